@@ -27,21 +27,24 @@ part of `elapsed_s` spent before the first iteration. A tqdm bar on stderr shows
 A solver is a step function plus a prox:
 - `tikhonov`: conjugate gradients on (AᵀA + λ_abs I) t = Aᵀ i (no constraint).
 - `fista`: FISTA (Beck & Teboulle 2009) with prox max(v − λ_abs/L, 0). The step (`StepRule`):
-  `deflated` (the default) takes the metric H = a·I + b·v₁v₁ᵀ, a = 1.01·λ₂ and a + b = 1.01·λ₁
-  of AᵀA (`LinearOperator.top_eigenpair`, `second_eigenvalue`), with its rank-one prox
-  (`DeflatedMetric`); `lipschitz` the scalar 1/L, L = 1.01·λ₁; `backtracking` starts L at the
-  Rayleigh quotient of Aᵀi and doubles it when the sufficient-decrease test fails. Every rule
-  keeps the test in its metric and grows the metric when it fails. A t is carried along the
-  iterates, so an iteration costs one forward and one adjoint. `restart=True` adds
+  `deflated` (the default) takes the metric H = a·I + V diag(b) Vᵀ of the top k = 8
+  eigenvectors of AᵀA (`LinearOperator.top_eigenpairs`, by Lanczos), a = 1.01·λ_{k+1},
+  a + b_i = 1.01·λ_i, with its rank-k prox (`DeflatedMetric`); `lipschitz` the scalar 1/L,
+  L = 1.01·λ₁ (power iteration); `backtracking` starts L at the Rayleigh quotient of Aᵀi and
+  doubles it when the sufficient-decrease test fails. Every rule keeps the test in its metric
+  and grows the metric when it fails. A t is carried along the iterates, so an iteration costs
+  one forward and one adjoint (the deflated step adds k-vector projections, about half a pair
+  at the paper's size, and about 2k + 5 normal evaluations of setup). `restart=True` adds
   O'Donoghue & Candès's gradient restart.
-  Evidence (benchmarks/time_to_solution.py, the Fig. 5 stack, λ_rel 0.003): a mask's kernel is
-  non-negative, so λ₁ (its mean) stands alone, λ₂/λ₁ = 0.022; plain FISTA needs 1991
-  iterations to come within 1e-3 of its 2000-iteration objective, the deflated step 291 (6.8×
-  fewer). Adaptive restart changed neither (1993 and 293 iterations; it fires about once in 300
-  iterations here, the iterates being far from the regime where momentum overshoots), and a
-  warm start from 20 CG iterations of Tikhonov (λ_rel 3e-3 or 1e-4, clipped to t ≥ 0) left
-  the objective after 100 more FISTA iterations at 4973 or 4596 against 5004 from zero, for
-  20 extra iterations' cost, so neither is on by default and there is no warm start.
+  Evidence (benchmarks/time_to_solution.py, the Fig. 5 stack, resampled, λ_rel 0.003): a
+  mask's kernel is non-negative, so λ₁ (its mean) stands alone and the spectrum falls steeply,
+  λ₂/λ₁ = 0.022, λ₉/λ₁ = 5.7e-4. Plain FISTA needs 1991 iterations to come within 1e-3 of its
+  own 2000-iteration objective; the deflated step 291 at rank 1 and 44 at rank 8 (45× fewer).
+  Adaptive restart changed nothing measurable (plain 1993 iterations, rank 1 293; it fired
+  once in 2000 iterations, the iterates being far from the regime where momentum overshoots),
+  and a warm start from 20 CG iterations of Tikhonov (λ_rel 3e-3 or 1e-4, clipped to t ≥ 0)
+  left the objective after 100 more plain iterations at 4973 or 4596 against 5004 from zero,
+  for 20 iterations' cost; so restart is off by default and there is no warm start.
 - `total_variation`: the same FISTA step (`lipschitz` or `backtracking`) with the prox of
   λ_abs·TV + ι(t ≥ 0), computed by the fast gradient projection (FGP) of Beck & Teboulle's
   constrained TV denoising, warm-started from the previous dual field. TV is isotropic over
