@@ -41,6 +41,7 @@ from typing import Literal
 import numpy as np
 import scipy.fft
 import scipy.ndimage as ndi
+import scipy.sparse
 
 from zcam.config.errors import InputError
 from zcam.recon.grids import KernelGrid, MeasurementGrid, SceneGrid
@@ -494,13 +495,16 @@ SOLVER_BUFFERS = {"fista": (7, 5), "tv": (20, 5), "tikhonov": (8, 4)}
 # Normal-operator evaluations of the eigenvalue setup: the power iteration for λ₁ (5 or 6 at
 # the paper's size, to 1e-4), or for FISTA's deflated step of rank k Lanczos (21 at k = 8).
 EIGENVALUE_PAIRS = {"tv": 6, "tikhonov": 6}
-# Planes of the FFT size that `MachineRates.measure` transforms.
+# Planes (for x and y) and rows (for z) of the FFT size that `MachineRates.measure` transforms.
 RATE_PLANES = 8
+RATE_ROWS = 16
 # Kernel build, seconds per kernel voxel on two cores (benchmarks/kernel.py): separable masks,
 # and the general path for any other mask (about 35× slower).
 KERNEL_S_PER_VOXEL = {"separable": 2.5e-8, "general": 9e-7}
 # Elementwise passes over float32 volumes per iteration, on top of the FFTs.
 ELEMENTWISE_PASSES = 24
+# Entries per row of a pixel-footprint matrix: 6 quadrature nodes × 4 cubic taps.
+FOOTPRINT_ROW_ENTRIES = 24
 
 
 @dataclass(frozen=True)
@@ -563,63 +567,102 @@ def _fft_flops(length: int, real: bool) -> float:
 
 def convolution_flops(
     fft: tuple[int, ...], source: tuple[int, int, int], target: tuple[int, int, int]
-) -> float:
-    """Floating-point operations of one pruned valid convolution (`ConvolutionOperator`)."""
+) -> tuple[float, float, float]:
+    """Floating-point operations of one pruned valid convolution (`ConvolutionOperator`), per
+    axis: (x, y, z), the spectrum product counted with z (both sweep the whole array)."""
     lz, ly, lx = fft
     half = lx // 2 + 1
     nz, ny, _ = source
     oz, oy, _ = target
     return (
-        (nz * ny + oz * oy) * _fft_flops(lx, real=True)
-        + (nz + oz) * half * _fft_flops(ly, real=False)
-        + 2 * ly * half * _fft_flops(lz, real=False)
-        + 6.0 * lz * ly * half
+        (nz * ny + oz * oy) * _fft_flops(lx, real=True),
+        (nz + oz) * half * _fft_flops(ly, real=False),
+        2 * ly * half * _fft_flops(lz, real=False) + 6.0 * lz * ly * half,
     )
+
+
+def _sparse_rate(columns: int) -> float:
+    """Flops per second of a pixel-footprint product (`recon.sensor_model`): a sparse matrix
+    with 24 entries a row times a dense float32 block, best of three."""
+    rows = 256
+    rng = np.random.default_rng(0)
+    indices = rng.integers(0, rows, (rows, FOOTPRINT_ROW_ENTRIES))
+    matrix = scipy.sparse.csr_matrix(
+        (
+            np.ones(indices.size, dtype=np.float32),
+            (np.repeat(np.arange(rows), FOOTPRINT_ROW_ENTRIES), indices.ravel()),
+        ),
+        shape=(rows, rows),
+    )
+    block = np.ones((rows, columns), dtype=np.float32)
+    best = math.inf
+    for _ in range(3):
+        start = time.perf_counter()
+        matrix @ block
+        best = min(best, time.perf_counter() - start)
+    return 2.0 * matrix.nnz * columns / max(best, 1e-9)
 
 
 @dataclass(frozen=True)
 class MachineRates:
-    """Measured throughput: FFT flops per second and bytes per second of elementwise work."""
+    """Measured throughput: FFT flops per second along x, y and z at an FFT size, and bytes
+    per second of elementwise work."""
 
-    fft_flops_per_s: float
+    fft_flops_per_s: tuple[float, float, float]
     bytes_per_s: float
+    sparse_flops_per_s: float = 1e9
 
     @classmethod
     def measure(
         cls, fft: tuple[int, ...] = (128, 256, 256), workers: int | None = None
     ) -> MachineRates:
-        """Time the transforms of a slab of the FFT size L: `RATE_PLANES` planes of its lateral
-        shape, each axis in turn as the operator does, so the line lengths and strides (and
-        the caches they miss) are those of the real problem; and one pass over a float32 array
-        of the same size. Best of three; about a tenth of one iteration's FFTs."""
+        """Time the transforms of two slabs of the FFT size L, as the operator runs them:
+        `RATE_PLANES` planes of its lateral shape for the x and y transforms, and the whole z
+        length over `RATE_ROWS` rows for the z transform, so the line lengths and strides (and
+        the caches they miss) are those of the real problem; and one pass over a float32
+        array. Best of three; a small fraction of one iteration's FFTs."""
         lz, ly, lx = fft
-        planes = min(lz, RATE_PLANES)
+        planes, rows = min(lz, RATE_PLANES), min(ly, RATE_ROWS)
         half = lx // 2 + 1
         real = np.ones((planes, ly, lx), dtype=np.float32)
-        work = np.ones((planes, ly, half), dtype=np.complex64)
+        lateral = np.ones((planes, ly, half), dtype=np.complex64)
+        axial = np.ones((lz, rows, half), dtype=np.complex64)
         flops = (
-            planes * ly * _fft_flops(lx, real=True)
-            + planes * half * _fft_flops(ly, real=False)
-            + ly * half * _fft_flops(planes, real=False)
+            planes * ly * _fft_flops(lx, real=True),
+            planes * half * _fft_flops(ly, real=False),
+            rows * half * _fft_flops(lz, real=False),
         )
-        best = passes = math.inf
+        best = [math.inf, math.inf, math.inf]
+        passes = math.inf
         for _ in range(3):
+            timings = []
             start = time.perf_counter()
             for z in range(planes):
-                work[z] = scipy.fft.rfft(real[z], axis=1, workers=workers)
-            scipy.fft.fft(work, axis=1, overwrite_x=True, workers=workers)
-            scipy.fft.fft(work, axis=0, overwrite_x=True, workers=workers)
-            best = min(best, time.perf_counter() - start)
+                lateral[z] = scipy.fft.rfft(real[z], axis=1, workers=workers)
+            timings.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            scipy.fft.fft(lateral, axis=1, overwrite_x=True, workers=workers)
+            timings.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            scipy.fft.fft(axial, axis=0, overwrite_x=True, workers=workers)
+            timings.append(time.perf_counter() - start)
+            best = [min(b, t) for b, t in zip(best, timings, strict=True)]
             start = time.perf_counter()
             np.multiply(real, 1.0, out=real)
             passes = min(passes, time.perf_counter() - start)
-        return cls(flops / best, 2 * real.nbytes / passes)
+        rates = tuple(f / max(b, 1e-9) for f, b in zip(flops, best, strict=True))
+        return cls((rates[0], rates[1], rates[2]), 2 * real.nbytes / passes, _sparse_rate(ly))
+
+    def seconds(self, flops: tuple[float, float, float]) -> float:
+        """Time of transforms with these flops along x, y and z."""
+        return sum(f / r for f, r in zip(flops, self.fft_flops_per_s, strict=True))
 
 
 def lanczos_volumes(rank: int) -> int:
-    """Scene-shaped float32 arrays the rank-k eigen solve holds: ARPACK's 2k + 3 Lanczos
-    vectors and 3 work vectors, two in the operator callback, and the k results."""
-    return (2 * rank + 3) + 3 + 2 + rank
+    """Scene-shaped float32 arrays the rank-k eigen solve holds at its peak: ARPACK's 2k + 3
+    Lanczos vectors and 3 work vectors, two in the operator callback, the k + 1 Ritz vectors
+    eigsh returns and the k kept of them."""
+    return (2 * rank + 3) + 3 + 2 + (rank + 1) + rank
 
 
 def deflation_rank(plan: ProblemPlan, solver_buffers: int = SOLVER_BUFFERS["fista"][0]) -> int:
@@ -698,11 +741,17 @@ def estimate_resources(
             + operator_extra
             + lanczos_volumes(rank) * scene_n * FLOAT_BYTES
         )
-    pair_flops = convolution_flops(
-        fft, plan.scene.shape, plan.measurement.shape
-    ) + convolution_flops(fft, plan.measurement.shape, plan.scene.shape)
+    pair_s = rates.seconds(
+        convolution_flops(fft, plan.scene.shape, plan.measurement.shape)
+    ) + rates.seconds(convolution_flops(fft, plan.measurement.shape, plan.scene.shape))
     elementwise_bytes = ELEMENTWISE_PASSES * (scene_n + data_n) * FLOAT_BYTES
-    iteration_s = pair_flops / rates.fft_flops_per_s + elementwise_bytes / rates.bytes_per_s
+    iteration_s = pair_s + elementwise_bytes / rates.bytes_per_s
+    if plan.model == ModelPath.SENSOR:
+        # P and Pᵀ: per frame, the rows' footprints over the grid's columns, then the columns'.
+        rows, cols = plan.frame_shape
+        grid_cols = plan.measurement.shape[2]
+        flops = 2 * 2 * FOOTPRINT_ROW_ENTRIES * rows * (grid_cols + cols) * len(plan.planes)
+        iteration_s += flops / rates.sparse_flops_per_s
     kernel_s = kernel_n * KERNEL_S_PER_VOXEL["separable" if separable_mask else "general"]
     eigen_pairs = 2 * rank + 5 if solver == "fista" else EIGENVALUE_PAIRS[solver]
     time_s = kernel_s + (iterations + eigen_pairs) * iteration_s
