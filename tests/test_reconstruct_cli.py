@@ -19,6 +19,7 @@ from zcam.recon.evaluate import locate_points
 from zcam.recon.grids import Axis, SceneGrid, inverse_gaps_mm
 from zcam.recon.masks import mask_from_name
 from zcam.rig.cli import main as zcam
+from zcam.rig.storage.runs import open_run
 from zcam.rig.workflows import reconstruct as workflow
 from zcam.sim.render import Renderer, SensorGeometry
 from zcam.sim.scenes import Scene
@@ -364,3 +365,26 @@ def test_a_point_whose_shadow_reaches_the_sensor_only_at_near_gaps(tmp_path):
     # Seen only through the edge of its shadow on a few frames: within 2 voxels laterally.
     assert found["default"].within(lateral_voxels=2, axial_voxels=1), found["default"]
     assert not found["no-margin"].found
+
+
+def test_the_profile_recon_block_supplies_bin_roi_tol_and_margin(stack):
+    import dataclasses
+
+    run = open_run(stack / "run")
+    recon = run.profile.recon.model_copy(
+        update={"bin": 2, "roi": (0, 8, 64, 32), "tol": 1e-4, "scene_margin": 3}
+    )
+    run = dataclasses.replace(run, profile=run.profile.model_copy(update={"recon": recon}))
+    setup = workflow.prepare(run, stack / "cal.json", depth_range_mm=(10.0, 25.0))
+    assert setup.window.binning == 2 and setup.window.roi_px == (0, 8, 64, 32)
+    assert setup.plan.frame_shape == (16, 32) and setup.tol == 1e-4
+    assert setup.geometry.pixel_pitch_mm == pytest.approx(2 * PITCH_MM)
+    assert setup.plan.scene.shape[1:] == (
+        setup.plan.measurement.shape[1] + 6,
+        setup.plan.measurement.shape[2] + 6,
+    )
+    explicit = workflow.prepare(run, stack / "cal.json", binning=1, roi_px=None, scene_margin=0)
+    assert (
+        explicit.window.binning == 1
+        and explicit.plan.scene.shape[1:] == (explicit.plan.measurement.shape[1:])
+    )
