@@ -493,8 +493,10 @@ COMPLEX_BYTES = 8
 # eigenvectors and, transiently, up to k/2 more (`DeflatedMetric._support_gram`).
 SOLVER_BUFFERS = {"fista": (7, 5), "tv": (20, 5), "tikhonov": (8, 4)}
 # Normal-operator evaluations of the eigenvalue setup: the power iteration for λ₁ (5 or 6 at
-# the paper's size, to 1e-4), or for FISTA's deflated step of rank k Lanczos (21 at k = 8).
-EIGENVALUE_PAIRS = {"tv": 6, "tikhonov": 6}
+# the paper's size, to 1e-4), or for FISTA's deflated step Lanczos (measured: 21 at rank 8 at
+# the paper's size, about 17 at rank 2 for 512 × 640 binned frames, ARPACK restarting more
+# with fewer vectors).
+EIGENVALUE_PAIRS = {"fista": 20, "tv": 6, "tikhonov": 6}
 # Planes (for x and y) and rows (for z) of the FFT size that `MachineRates.measure` transforms.
 RATE_PLANES = 8
 RATE_ROWS = 16
@@ -753,8 +755,7 @@ def estimate_resources(
         flops = 2 * 2 * FOOTPRINT_ROW_ENTRIES * rows * (grid_cols + cols) * len(plan.planes)
         iteration_s += flops / rates.sparse_flops_per_s
     kernel_s = kernel_n * KERNEL_S_PER_VOXEL["separable" if separable_mask else "general"]
-    eigen_pairs = 2 * rank + 5 if solver == "fista" else EIGENVALUE_PAIRS[solver]
-    time_s = kernel_s + (iterations + eigen_pairs) * iteration_s
+    time_s = kernel_s + (iterations + EIGENVALUE_PAIRS[solver]) * iteration_s
     return ResourceEstimate(
         peak_bytes=int(baseline_bytes + max(phases.values())),
         phases_bytes=phases,
