@@ -34,7 +34,7 @@ A solver is a step function plus a prox:
   doubles it when the sufficient-decrease test fails. Every rule keeps the test in its metric
   and grows the metric when it fails. A t is carried along the iterates, so an iteration costs
   one forward and one adjoint (the deflated step adds k-vector projections, about half a pair
-  at the paper's size, and about 2k + 5 normal evaluations of setup). `restart=True` adds
+  at the paper's size, and about 20 normal evaluations of Lanczos setup). `restart=True` adds
   O'Donoghue & Candès's gradient restart.
   Evidence (benchmarks/time_to_solution.py, the Fig. 5 stack, resampled, λ_rel 0.003): a
   mask's kernel is non-negative, so λ₁ (its mean) stands alone and the spectrum falls steeply,
