@@ -9,8 +9,9 @@ The independent fixture's mseq-2-8 stack (../shared/fixtures/fig5/mseq-2-8.npz, 
 of plain FISTA (step 1/L, L = 1.01·λ₁) and the deflated step (rank 8) after
 `--reference-iterations`.
 For each variant: the iterations and the wall time (setup — eigenvalues — included) until the
-objective is within 1e-3 (relative) of the reference, and how many times fewer iterations than
-plain FISTA that is. Whether every ball is within 1 voxel laterally and 2 axially
+objective is within 1e-3 (relative) of each reference — plain FISTA's 2000-iteration objective,
+and the best of the 2000-iteration runs — and how many times fewer iterations than plain FISTA
+that is (where plain never gets there, against the 2000 it ran). Whether every ball is within 1 voxel laterally and 2 axially
 (`recon.evaluate.locate_points`, as tests/test_paper_fig5.py checks) at that point (deflated)
 and after 50 iterations (both). Then the plain figure: 50 FISTA iterations, with the 1-minute
 load average beside it.
@@ -111,9 +112,12 @@ def main(argv: list[str] | None = None) -> int:
         variant: solve(built, variant, args.reference_iterations)
         for variant in ("lipschitz", "deflated")
     }
-    reference = min(min(r.history["objective"]) for r, _, _ in runs.values())
-    figures["reference_objective"] = reference
-    level = reference * (1 + TARGET)
+    references = {
+        "plain_2000": runs["lipschitz"][0].history["objective"][-1],
+        "best_2000": min(min(r.history["objective"]) for r, _, _ in runs.values()),
+    }
+    figures["reference_objectives"] = references
+    level = references["best_2000"] * (1 + TARGET)
     for variant in args.variants.split(","):
         if variant not in runs:
             runs[variant] = solve(
@@ -123,21 +127,26 @@ def main(argv: list[str] | None = None) -> int:
                 callback=lambda k, state: state.report.objective <= level,
             )
         result, stamps, method = runs[variant]
-        reached = np.nonzero(np.array(result.history["objective"]) <= level)[0]
-        iterations = int(reached[0]) + 1 if reached.size else None
-        figures[variant] = {
-            "iterations_to_1e-3": iterations,
-            "seconds_to_1e-3": stamps[iterations - 1] if iterations else None,
+        objective = np.array(result.history["objective"])
+        entry: dict[str, object] = {
             "setup_s": result.setup_s,
             "objective_after_all": result.history["objective"][-1],
             "restarts": method.restarts,
             "backtracks": method.backtracks,
         }
-    plain = figures["lipschitz"]["iterations_to_1e-3"]
-    for variant in args.variants.split(","):
-        entry = figures[variant]
-        if plain and entry["iterations_to_1e-3"]:
-            entry["fewer_iterations_than_plain"] = plain / entry["iterations_to_1e-3"]
+        for name, value in references.items():
+            reached = np.nonzero(objective <= value * (1 + TARGET))[0]
+            iterations = int(reached[0]) + 1 if reached.size else None
+            entry[f"iterations_to_1e-3_of_{name}"] = iterations
+            entry[f"seconds_to_1e-3_of_{name}"] = stamps[iterations - 1] if iterations else None
+        figures[variant] = entry
+    for name in references:
+        key = f"iterations_to_1e-3_of_{name}"
+        plain = figures["lipschitz"][key] or args.reference_iterations
+        for variant in args.variants.split(","):
+            entry = figures[variant]
+            if entry[key]:
+                entry[f"fewer_iterations_than_plain_{name}"] = plain / entry[key]
     deflated, _, _ = solve(
         built,
         "deflated",
