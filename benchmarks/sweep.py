@@ -6,10 +6,13 @@ workers with 1 thread each (issue 14, part 3). Prints figures; gates nothing.
 The independent fixture's mseq-2-8 stack is imported twice (two noise seeds) as runs of
 64 × 114 × 171 with an ideal calibration; the sweep is those 2 runs × 4 values of λ_rel
 (FISTA, sensor model, no scene margin: a 64 × 114 × 171 scene), through `reconstruct_many`:
-once in this process (each task using every core for its FFTs), once on a fresh
-LocalCluster(2 workers, 1 thread, 1 FFT thread each). Figures: both wall times, the speed-up,
-the ideal for the cores used (min(cores, workers)), the efficiency, the sum of the tasks' own
-times on the cluster, and the per-task overhead: (wall × workers − Σ task time) / tasks, the
+once in a child process pinned to one core (the serial time the ideal is measured against),
+once in this process (each task using every core for its FFTs: what a sweep without dask
+gets), and once on a fresh LocalCluster(2 workers, 1 thread, 1 FFT thread each). Figures: the
+wall times, the speed-up over each sequential run, the ideal for the cores used
+(min(cores, workers) over one core), the efficiency (one-core time / (workers × cluster time)),
+the sum of the tasks' own times on the cluster, and the per-task overhead:
+(wall × workers − Σ task time) / tasks, the
 time a worker spends on a task outside `execute` (scheduling, transfer, start-up), spread over
 the tasks (a task's time is `TaskResult.task_s`, from opening the run to the written volume).
 The cluster's start-up is timed separately and not counted in its wall time.
@@ -20,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -68,19 +72,64 @@ def make_runs(folder: Path) -> tuple[list[Path], Path]:
     return runs, calibration
 
 
+def sweep_options(iterations: int) -> tuple[list[dict[str, object]], dict[str, object]]:
+    settings = [{"solver": "fista", "lambda_rel": lam} for lam in LAMBDAS]
+    return settings, dict(iterations=iterations, scene_margin=0, progress=False)
+
+
+def one_core_child(folder: Path, iterations: int) -> int:
+    """In the pinned child: the sweep one task after another; prints its wall time."""
+    settings, options = sweep_options(iterations)
+    runs = [folder / "run0", folder / "run1"]
+    start = time.perf_counter()
+    reconstruct_many(
+        runs,
+        folder / "calibration.json",
+        folder / "one-core",
+        settings=settings,
+        use_dask=False,
+        **options,
+    )
+    print(json.dumps({"seconds": time.perf_counter() - start}))
+    return 0
+
+
+def one_core_sequential(folder: Path, iterations: int) -> float:
+    """The sequential sweep in a child process whose affinity is one core (1 FFT thread)."""
+    core = min(os.sched_getaffinity(0))
+    child = subprocess.run(
+        [
+            sys.executable,
+            __file__,
+            "--one-core-child",
+            str(folder),
+            "--iterations",
+            str(iterations),
+        ],
+        preexec_fn=lambda: os.sched_setaffinity(0, {core}),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return float(json.loads(child.stdout.splitlines()[-1])["seconds"])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--iterations", type=int, default=50)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--one-core-child", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.one_core_child:
+        return one_core_child(args.one_core_child, args.iterations)
     import distributed
 
-    settings = [{"solver": "fista", "lambda_rel": lam} for lam in LAMBDAS]
-    options = dict(iterations=args.iterations, scene_margin=0, progress=False)
+    settings, options = sweep_options(args.iterations)
     figures: dict[str, object] = {"cores": os.cpu_count(), "load_1min_before": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory() as temporary:
         folder = Path(temporary)
         runs, calibration = make_runs(folder)
+        figures["sequential_one_core_s"] = one_core_sequential(folder, args.iterations)
         start = time.perf_counter()
         sequential = reconstruct_many(
             runs, calibration, folder / "sequential", settings=settings, use_dask=False, **options
@@ -108,9 +157,10 @@ def main(argv: list[str] | None = None) -> int:
         ideal = min(os.cpu_count() or 1, workers)
         figures.update(
             tasks=tasks,
-            speed_up=figures["sequential_s"] / figures["dask_s"],
+            speed_up_over_one_core=figures["sequential_one_core_s"] / figures["dask_s"],
+            speed_up_over_sequential=figures["sequential_s"] / figures["dask_s"],
             ideal_speed_up=ideal,
-            efficiency=figures["sequential_s"] / figures["dask_s"] / ideal,
+            efficiency=figures["sequential_one_core_s"] / figures["dask_s"] / ideal,
             sequential_task_s=[round(r.task_s, 2) for r in sequential.results],
             dask_task_s=[round(r.task_s, 2) for r in parallel.results],
             per_task_overhead_s=(figures["dask_s"] * workers - task_s) / tasks,

@@ -14,7 +14,10 @@ and the best of the 2000-iteration runs — and how many times fewer iterations 
 that is (where plain never gets there, against the 2000 it ran). Whether every ball is within 1 voxel laterally and 2 axially
 (`recon.evaluate.locate_points`, as tests/test_paper_fig5.py checks) at that point (deflated)
 and after 50 iterations (both). Then the plain figure: 50 FISTA iterations, with the 1-minute
-load average beside it.
+load average beside it. All of that runs cold: the kernel cache (`$ZCAM_CACHE_DIR`) is a fresh
+folder with a cap of 0, so no run finds the eigenpairs of another. Last, `deflated_warm`: the
+same time to 1e-3 when the eigenpairs of the operator are in the disk cache (as for the next
+run of a time series, or a sweep's next λ), after one run that put them there.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -55,9 +59,11 @@ def problem(model: str):
 
 
 def solve(built, variant: str, iterations: int, callback=None):
-    """A fresh operator eigen-cache per run, so each variant pays for its own setup."""
+    """A fresh operator eigen-cache per run, so each variant pays for its own setup (and its
+    operator's fingerprint, as a new process would)."""
     built.operator._lipschitz.clear()
     built.operator._eigenpairs.clear()
+    built.operator._fingerprint = None
     step, _, restart = variant.partition("+")
     method = Fista(
         built.operator,
@@ -97,6 +103,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default="lipschitz,deflated,deflated+restart")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory() as cache:
+        os.environ["ZCAM_CACHE_DIR"] = cache
+        os.environ["ZCAM_CACHE_MAX_MB"] = "0"
+        figures = measure(args)
+    if args.json:
+        print(json.dumps(figures, indent=2))
+    else:
+        for name, value in figures.items():
+            shown = f"{value:.4g}" if isinstance(value, float) else value
+            print(f"{name:28s} {shown}")
+    return 0
+
+
+def warm(built, level: float) -> dict[str, object]:
+    """Time to `level` with the eigenpairs in the disk cache (a first run stores them)."""
+    del os.environ["ZCAM_CACHE_MAX_MB"]
+    solve(built, "deflated", 1)
+    result, stamps, _ = solve(
+        built, "deflated", 2000, callback=lambda k, state: state.report.objective <= level
+    )
+    return {
+        "setup_s": result.setup_s,
+        "iterations_to_1e-3_of_best_2000": result.iterations,
+        "seconds_to_1e-3_of_best_2000": stamps[-1],
+    }
+
+
+def measure(args: argparse.Namespace) -> dict[str, object]:
     built, centres = problem(args.model)
     figures: dict[str, object] = {
         "cores": os.cpu_count(),
@@ -161,13 +195,9 @@ def main(argv: list[str] | None = None) -> int:
         figures[f"{variant}_50_iterations_setup_s"] = result.setup_s
         figures[f"balls_at_50_{variant}"] = balls(result.volume, built.scene, centres)
     figures["load_1min"] = [load, os.getloadavg()[0]]
-    if args.json:
-        print(json.dumps(figures, indent=2))
-    else:
-        for name, value in figures.items():
-            shown = f"{value:.4g}" if isinstance(value, float) else value
-            print(f"{name:28s} {shown}")
-    return 0
+    figures["deflated_warm"] = warm(built, level)
+    figures["load_1min_after_warm"] = os.getloadavg()[0]
+    return figures
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """The on-disk cache of 3D kernels: where it is, how big it may grow, and what it holds.
 
-Kernels are .npy files named by a key of everything they depend on (`zcam.recon.kernel`).
-The folder is `$ZCAM_CACHE_DIR/kernels`, or `~/.cache/zcam/kernels` without the variable. The
+Kernels are .npy files named by a key of everything they depend on (`zcam.recon.kernel`);
+beside them, .npz files hold the top eigenpairs of an operator's AᵀA (the deflated FISTA step's
+Lanczos setup, `zcam.recon.operator.LinearOperator.top_eigenpairs`), named by a digest of what
+the operator computes. The folder is `$ZCAM_CACHE_DIR/kernels`, or `~/.cache/zcam/kernels` without the variable. The
 cache holds at most `$ZCAM_CACHE_MAX_MB` megabytes (default `DEFAULT_MAX_MB`): after each new
 kernel the least recently used ones (by modification time, refreshed on every load) are
 removed until it fits, and a kernel larger than the whole cap is not kept at all. Files are
@@ -13,15 +15,18 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from zcam.config.errors import InputError
 
 DEFAULT_MAX_MB = 2048.0
-PATTERN = "kernel-*.npy"
+PATTERNS = ("kernel-*.npy", "eigen-*.npz")
 
 
 def default_cache_dir() -> Path:
@@ -47,7 +52,8 @@ def max_cache_bytes() -> int:
 
 @dataclass(frozen=True)
 class CacheInfo:
-    """What the cache folder holds: its kernels, their total size, and the cap."""
+    """What the cache folder holds: its entries (kernels and eigenpairs), their total size, and
+    the cap."""
 
     folder: Path
     files: int
@@ -56,9 +62,9 @@ class CacheInfo:
 
 
 def _entries(folder: Path) -> list[tuple[float, int, Path]]:
-    """(mtime, size, path) of every kernel in `folder`, least recently used first."""
+    """(mtime, size, path) of every entry in `folder`, least recently used first."""
     entries = []
-    for path in folder.glob(PATTERN):
+    for path in (path for pattern in PATTERNS for path in folder.glob(pattern)):
         try:
             status = path.stat()
         except FileNotFoundError:
@@ -75,7 +81,7 @@ def cache_info(folder: Path | None = None) -> CacheInfo:
 
 
 def clear_cache(folder: Path | None = None) -> int:
-    """Remove every cached kernel; return how many were removed."""
+    """Remove every cached kernel and eigenpair set; return how many files were removed."""
     folder = default_cache_dir() if folder is None else folder
     removed = 0
     for _, _, path in _entries(folder) if folder.is_dir() else []:
@@ -106,17 +112,45 @@ def _evict(folder: Path, max_bytes: int) -> None:
         total -= size
 
 
+def load_arrays(
+    path: Path, expected: dict[str, tuple[tuple[int, ...], str]]
+) -> dict[str, np.ndarray] | None:
+    """The arrays of the cached .npz at `path` when it holds exactly `expected` (name → shape,
+    dtype); marks it used."""
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            arrays = {name: stored[name] for name in stored.files}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    found = {name: (array.shape, array.dtype.str) for name, array in arrays.items()}
+    if found != {name: (shape, np.dtype(dtype).str) for name, (shape, dtype) in expected.items()}:
+        return None
+    os.utime(path)
+    return arrays
+
+
 def save(path: Path, values: np.ndarray) -> bool:
-    """Keep `values` at `path` within the cap (oldest kernels go first); False if too large."""
+    """Keep `values` at `path` (.npy) within the cap (oldest entries go first); False if too
+    large."""
+    return _keep(path, values.nbytes, lambda stream: np.save(stream, values, allow_pickle=False))
+
+
+def save_arrays(path: Path, arrays: dict[str, np.ndarray]) -> bool:
+    """Keep `arrays` at `path` (.npz, uncompressed) within the cap; False if too large."""
+    size = sum(array.nbytes for array in arrays.values())
+    return _keep(path, size, lambda stream: np.savez(stream, **arrays))
+
+
+def _keep(path: Path, size_bytes: int, write: Callable[[BinaryIO], object]) -> bool:
     max_bytes = max_cache_bytes()
-    if values.nbytes > max_bytes:
+    if size_bytes > max_bytes:
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
-    _evict(path.parent, max_bytes - values.nbytes)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".npy.part")
+    _evict(path.parent, max_bytes - size_bytes)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=path.suffix + ".part")
     try:
         with os.fdopen(handle, "wb") as stream:
-            np.save(stream, values, allow_pickle=False)
+            write(stream)
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)

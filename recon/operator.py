@@ -26,13 +26,16 @@ Conventions (DESIGN.md §3, `recon.kernel`):
   AᵀA (the Lipschitz constant of the gradient of ½‖A t − y‖²) by power iteration, and
   `norm_estimate()` its square root, ‖A‖; `top_eigenpair()` adds its eigenvector, and
   `top_eigenpairs(k)` the k largest by Lanczos with the next eigenvalue (the solvers' deflated
-  step).
+  step), kept in the kernel cache on disk (`recon.kernel_cache`) under the operator's
+  `fingerprint()`, so the next reconstruction with the same operator (another run of a time
+  series, a sweep's next λ or worker) loads them instead of paying the Lanczos setup again.
 - `dottest(A)` checks that `adjoint` is the adjoint of `forward` (⟨A x, y⟩ = ⟨x, Aᵀ y⟩ for
   random x, y); every new operator should pass it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 from abc import ABC, abstractmethod
@@ -43,6 +46,8 @@ import scipy.fft
 import scipy.sparse.linalg
 
 from zcam.config.errors import InputError
+from zcam.config.files import software_version
+from zcam.recon import kernel_cache
 from zcam.recon.grids import MeasurementGrid, SceneGrid
 from zcam.recon.kernel import kernel as build_kernel
 from zcam.recon.masks import Mask
@@ -86,6 +91,7 @@ class LinearOperator(ABC):
         self._lipschitz: dict[tuple[float, int, int], tuple[float, np.ndarray]] = {}
         self._eigenpairs: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
         self._normal_buffer: np.ndarray | None = None
+        self._fingerprint: str | None = None
 
     @abstractmethod
     def _forward(self, x: np.ndarray, out: np.ndarray) -> None:
@@ -143,32 +149,68 @@ class LinearOperator(ABC):
             self._lipschitz[key] = self._power_iteration(rtol, max_iterations, seed)
         return self._lipschitz[key]
 
-    def top_eigenpairs(self, count: int, *, rtol: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
+    def top_eigenpairs(
+        self, count: int, *, rtol: float = 1e-2, persist: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The `count` + 1 largest eigenvalues of AᵀA (descending, float64) and the unit
         eigenvectors of the first `count` (float32, shape (count, *input_shape)), by Lanczos
         (ARPACK's eigsh, from a seeded start, so the same problem gives the same vectors),
-        to `rtol` relative; cached per arguments."""
+        to `rtol` relative; cached per arguments, and with `persist` in the disk cache under
+        the operator's `fingerprint()`."""
         key = (count, rtol)
-        if key not in self._eigenpairs:
-            size = math.prod(self.input_shape)
-            buffer = np.empty(self.input_shape, dtype=DTYPE)
+        if key in self._eigenpairs:
+            return self._eigenpairs[key]
+        path = None
+        if persist:
+            name = f"{self.fingerprint()};k{count};rtol{rtol!r}"
+            digest = hashlib.sha256(name.encode()).hexdigest()[:32]
+            path = kernel_cache.default_cache_dir() / f"eigen-{digest}.npz"
+            expected = {
+                "values": ((count + 1,), "float64"),
+                "vectors": ((count, *self.input_shape), "float32"),
+            }
+            stored = kernel_cache.load_arrays(path, expected) if path.exists() else None
+            if stored is not None:
+                self._eigenpairs[key] = (stored["values"], stored["vectors"])
+                return self._eigenpairs[key]
+        values, vectors = self._lanczos(count, rtol)
+        self._eigenpairs[key] = (values, vectors)
+        if path is not None:
+            kernel_cache.save_arrays(path, {"values": values, "vectors": vectors})
+        return values, vectors
 
-            def apply(vector: np.ndarray) -> np.ndarray:
-                self._normal(vector.astype(DTYPE, copy=False).reshape(self.input_shape), buffer)
-                return buffer.ravel().copy()
+    def _lanczos(self, count: int, rtol: float) -> tuple[np.ndarray, np.ndarray]:
+        size = math.prod(self.input_shape)
+        buffer = np.empty(self.input_shape, dtype=DTYPE)
 
-            normal = scipy.sparse.linalg.LinearOperator((size, size), matvec=apply, dtype=DTYPE)
-            start = np.random.default_rng(0).standard_normal(size).astype(DTYPE)
-            values, vectors = scipy.sparse.linalg.eigsh(
-                normal, k=count + 1, which="LA", tol=rtol, v0=start, ncv=2 * count + 3
-            )
-            order = np.argsort(values)[::-1]
-            top = np.ascontiguousarray(vectors[:, order[:count]].T, dtype=DTYPE)
-            self._eigenpairs[key] = (
-                values[order].astype(np.float64),
-                top.reshape(count, *self.input_shape),
-            )
-        return self._eigenpairs[key]
+        def apply(vector: np.ndarray) -> np.ndarray:
+            self._normal(vector.astype(DTYPE, copy=False).reshape(self.input_shape), buffer)
+            return buffer.ravel().copy()
+
+        normal = scipy.sparse.linalg.LinearOperator((size, size), matvec=apply, dtype=DTYPE)
+        start = np.random.default_rng(0).standard_normal(size).astype(DTYPE)
+        values, vectors = scipy.sparse.linalg.eigsh(
+            normal, k=count + 1, which="LA", tol=rtol, v0=start, ncv=2 * count + 3
+        )
+        order = np.argsort(values)[::-1]
+        top = np.ascontiguousarray(vectors[:, order[:count]].T, dtype=DTYPE)
+        return values[order].astype(np.float64), top.reshape(count, *self.input_shape)
+
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of what the operator computes: its class, shapes and zcam's version,
+        and the bytes of AᵀA applied to a seeded random probe. Two operators with the same
+        fingerprint give bit-identical results on that probe, which for different linear maps
+        is not a coincidence that happens; one normal evaluation, cached."""
+        if self._fingerprint is None:
+            probe = np.random.default_rng(12345).standard_normal(self.input_shape)
+            image = np.empty(self.input_shape, dtype=DTYPE)
+            self._normal(probe.astype(DTYPE), image)
+            digest = hashlib.sha256()
+            digest.update(f"{type(self).__name__};{self.input_shape};{self.output_shape};".encode())
+            digest.update(f"zcam{software_version()};".encode())
+            digest.update(image.tobytes())
+            self._fingerprint = digest.hexdigest()
+        return self._fingerprint
 
     def norm_estimate(self, **options: float) -> float:
         """‖A‖ = √lipschitz()."""
@@ -199,8 +241,17 @@ def fft_shape(kernel_shape: Sequence[int]) -> Shape:
     return tuple(scipy.fft.next_fast_len(int(n), real=True) for n in kernel_shape)
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity: taskset, a container's cpuset), which
+    can be fewer than the machine's `os.cpu_count()`; the default number of FFT threads."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # no affinity on macOS and Windows
+        return os.cpu_count() or 1
+
+
 def _fft_workers(workers: int | None) -> int:
-    count = (os.cpu_count() or 1) if workers is None else workers
+    count = usable_cores() if workers is None else workers
     if count < 1:
         raise InputError(f"workers: expected ≥ 1, got {count}")
     return count

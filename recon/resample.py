@@ -49,7 +49,6 @@ off-centre window the measurement grid is centred on the p̃ range common to eve
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal
@@ -59,6 +58,7 @@ import scipy.sparse
 
 from zcam.config.errors import InputError
 from zcam.recon.grids import Axis, MeasurementGrid
+from zcam.recon.operator import usable_cores
 
 
 @dataclass(frozen=True)
@@ -306,7 +306,7 @@ def resample_stack(
         planes[k] = resample_frame(frames[k], gaps_mm[k], pixel_pitch_mm, grid, tuple(drift_px[k]))
 
     # The sparse products release the GIL, so frames resample in parallel.
-    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+    with ThreadPoolExecutor(max_workers=usable_cores()) as pool:
         list(pool.map(resample_one, range(frames.shape[0])))
     along = d_tilde_weights(-1.0 / gaps_mm, grid.d_tilde)
     if _is_identity(along):

@@ -426,8 +426,10 @@ class DeflatedMetric:
         self.root = root
 
     def inner(self, first: np.ndarray, second: np.ndarray) -> float:
+        along_first = self._project(first)
+        along_second = along_first if second is first else self._project(second)
         return self.a * float(np.vdot(first, second)) + float(
-            np.sum(self.b * self._project(first) * self._project(second))
+            np.sum(self.b * along_first * along_second)
         )
 
 

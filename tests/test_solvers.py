@@ -263,6 +263,46 @@ def test_top_eigenpairs_match_a_dense_eigensolver(two_planes):
     np.testing.assert_allclose(overlaps, np.eye(3), atol=1e-3)
 
 
+def test_eigenpairs_come_back_from_the_disk_cache_for_the_same_operator_only(
+    tmp_path, monkeypatch
+):
+    """A second, separately built operator with the same kernel loads the first's eigenpairs
+    (its Lanczos never runs); one whose kernel differs in one value computes its own, which
+    match a dense solve; a damaged cache file is recomputed."""
+    from zcam.recon import kernel_cache
+
+    monkeypatch.setenv("ZCAM_CACHE_DIR", str(tmp_path))
+    values, shape = model(7.5, 8.5)
+    first = ConvolutionOperator(values, shape, workers=1)
+    expected = first.top_eigenpairs(3, rtol=1e-6)
+    [entry] = tmp_path.glob("kernels/eigen-*.npz")
+    assert kernel_cache.cache_info().files == 1
+    again = ConvolutionOperator(values.copy(), shape, workers=2)
+    assert again.fingerprint() == first.fingerprint()
+
+    def no_lanczos(*args):
+        raise AssertionError("the eigenpairs should have come from the disk cache")
+
+    monkeypatch.setattr(again, "_lanczos", no_lanczos)
+    loaded = again.top_eigenpairs(3, rtol=1e-6)
+    np.testing.assert_array_equal(loaded[0], expected[0])
+    np.testing.assert_array_equal(loaded[1], expected[1])
+
+    changed = values.copy()
+    changed.flat[values.argmax()] *= 1.5
+    other = ConvolutionOperator(changed, shape, workers=1)
+    assert other.fingerprint() != first.fingerprint()
+    gram = dense(other)
+    eigenvalues = np.linalg.eigvalsh(gram.T @ gram)[::-1][:4]
+    np.testing.assert_allclose(other.top_eigenpairs(3, rtol=1e-6)[0], eigenvalues, rtol=1e-4)
+    assert len(list(tmp_path.glob("kernels/eigen-*.npz"))) == 2
+
+    entry.write_bytes(entry.read_bytes()[:100])
+    fresh = ConvolutionOperator(values, shape, workers=1)
+    np.testing.assert_allclose(fresh.top_eigenpairs(3, rtol=1e-6)[0], expected[0], rtol=1e-6)
+    assert kernel_cache.clear_cache() == 2
+
+
 @pytest.mark.parametrize("rank", [1, 3])
 def test_deflated_prox_solves_its_metric_problem(rank):
     """The rank-k metric prox against L-BFGS-B on the same bound-constrained problem."""

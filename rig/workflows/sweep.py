@@ -44,6 +44,7 @@ from tqdm import tqdm
 from zcam.calib.record import Calibration
 from zcam.config.errors import InputError
 from zcam.config.files import write_json_atomic
+from zcam.recon.operator import usable_cores
 from zcam.recon.reconstruct import OperatorCache
 from zcam.rig.workflows.calibrate import RunSource, as_run
 from zcam.rig.workflows.reconstruct import (
@@ -152,7 +153,7 @@ def _task_entry(run: str, name: str, outcome: dict[str, Any]) -> dict[str, Any]:
 
 def _local_cluster_size(n_tasks: int, peak_bytes: int) -> tuple[int, int]:
     """(workers, FFT threads per task): no more workers than cores, tasks, or memory allows."""
-    cores = os.cpu_count() or 1
+    cores = usable_cores()
     by_memory = max(1, int(0.8 * available_memory_bytes() // max(peak_bytes, 1)))
     workers = max(1, min(cores, n_tasks, by_memory))
     return workers, max(1, cores // workers)
@@ -350,7 +351,7 @@ def _run_distributed(
     if scheduler is None:
         workers, fft_workers = _local_cluster_size(len(specs), peak_bytes)
         if n_workers is not None:
-            workers, fft_workers = n_workers, max(1, (os.cpu_count() or 1) // n_workers)
+            workers, fft_workers = n_workers, max(1, usable_cores() // n_workers)
         cluster = distributed.LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
