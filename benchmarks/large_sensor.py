@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.fft
+from printing import print_figures
 
 from zcam.recon.grids import inverse_gaps_mm
 
@@ -149,12 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         bare_s = bare_ffts_s(estimate["fft_shape"], args.repeats)
         figures["four_bare_ffts_s"] = bare_s
         figures["iteration_to_bare_ratio"] = iteration_s / bare_s
-    if args.json:
-        print(json.dumps(figures, indent=2))
-    else:
-        for name, value in figures.items():
-            shown = f"{value:.4g}" if isinstance(value, float) else value
-            print(f"{name:28s} {shown}")
+    print_figures(figures, args.json)
     return 0
 
 

@@ -16,7 +16,6 @@ eigenvector setup included), with the 1-minute load average beside them; peak re
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import sys
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.fft
+from printing import print_figures
 
 from zcam.recon.grids import MeasurementGrid, SceneGrid
 from zcam.recon.kernel import kernel
@@ -116,12 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         figures[f"fista_{step}_final_residual"] = result.history["residual"][-1]
     figures["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
-    if args.json:
-        print(json.dumps(figures, indent=2))
-    else:
-        for name, value in figures.items():
-            shown = f"{value:.4g}" if isinstance(value, float) else value
-            print(f"{name:24s} {shown}")
+    print_figures(figures, args.json, width=24)
     return 0
 
 

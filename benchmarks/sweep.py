@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from printing import print_figures
 
 from zcam.rig.cli import main as zcam
 from zcam.rig.workflows.sweep import reconstruct_many
@@ -174,12 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             ),
         )
     figures["load_1min_after"] = os.getloadavg()[0]
-    if args.json:
-        print(json.dumps(figures, indent=2))
-    else:
-        for name, value in figures.items():
-            shown = f"{value:.4g}" if isinstance(value, float) else value
-            print(f"{name:28s} {shown}")
+    print_figures(figures, args.json)
     return 0
 
 

@@ -23,7 +23,6 @@ run of a time series, or a sweep's next λ), after one run that put them there.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -31,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from printing import print_figures
 
 from zcam.recon.evaluate import locate_points
 from zcam.recon.masks import Mask
@@ -107,12 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["ZCAM_CACHE_DIR"] = cache
         os.environ["ZCAM_CACHE_MAX_MB"] = "0"
         figures = measure(args)
-    if args.json:
-        print(json.dumps(figures, indent=2))
-    else:
-        for name, value in figures.items():
-            shown = f"{value:.4g}" if isinstance(value, float) else value
-            print(f"{name:28s} {shown}")
+    print_figures(figures, args.json)
     return 0
 
 

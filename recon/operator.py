@@ -103,26 +103,24 @@ class LinearOperator(ABC):
 
     def forward(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """A x, shape `output_shape`."""
-        where = f"{type(self).__name__}.forward"
-        x = checked(where, "x", x, self.input_shape)
-        result = _output(where, out, self.output_shape)
-        self._forward(x, result)
-        return result
+        return self._checked_apply("forward", "x", x, out, self.output_shape)
 
     def adjoint(self, y: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Aᵀ y, shape `input_shape`."""
-        where = f"{type(self).__name__}.adjoint"
-        y = checked(where, "y", y, self.output_shape)
-        result = _output(where, out, self.input_shape)
-        self._adjoint(y, result)
-        return result
+        return self._checked_apply("adjoint", "y", y, out, self.input_shape)
 
     def normal(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """AᵀA x, shape `input_shape` (one reused intermediate of `output_shape`)."""
-        where = f"{type(self).__name__}.normal"
-        x = checked(where, "x", x, self.input_shape)
-        result = _output(where, out, self.input_shape)
-        self._normal(x, result)
+        return self._checked_apply("normal", "x", x, out, self.input_shape)
+
+    def _checked_apply(
+        self, method: str, name: str, values: np.ndarray, out: np.ndarray | None, shape: Shape
+    ) -> np.ndarray:
+        where = f"{type(self).__name__}.{method}"
+        given_shape = self.output_shape if method == "adjoint" else self.input_shape
+        values = checked(where, name, values, given_shape)
+        result = _output(where, out, shape)
+        getattr(self, f"_{method}")(values, result)
         return result
 
     def _normal(self, x: np.ndarray, out: np.ndarray) -> None:
