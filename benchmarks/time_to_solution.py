@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/time_to_solution.py [--reference-iterations 2000]
         [--model resampled|sensor] [--variants lipschitz,deflated,deflated+restart] [--json]
+        [--references PREVIOUS.json]
 
 The independent fixture's mseq-2-8 stack (../shared/fixtures/fig5/mseq-2-8.npz, 64 × 114 ×
 171, its noise added with a seeded RNG) is reconstructed on the scene of the measurement
@@ -11,9 +12,11 @@ of plain FISTA (step 1/L, L = 1.01·λ₁) and the deflated step (rank 8) after
 For each variant: the iterations and the wall time (setup — eigenvalues — included) until the
 objective is within 1e-3 (relative) of each reference — plain FISTA's 2000-iteration objective,
 and the best of the 2000-iteration runs — and how many times fewer iterations than plain FISTA
-that is (where plain never gets there, against the 2000 it ran). Whether every ball is within 1 voxel laterally and 2 axially
-(`recon.evaluate.locate_points`, as tests/test_paper_fig5.py checks) at that point (deflated)
-and after 50 iterations (both). Then the plain figure: 50 FISTA iterations, with the 1-minute
+that is (where plain never gets there, against the 2000 it ran). With `--references`, the
+reference objectives come from an earlier run's output and only the deflated step is timed (to
+plain FISTA's 2000-iteration objective). Whether every ball is within 1 voxel laterally and 2
+axially (`recon.evaluate.locate_points`, as tests/test_paper_fig5.py checks) when the deflated
+step reaches each reference, and after 50 iterations (both). Then the plain figure: 50 FISTA iterations, with the 1-minute
 load average beside it. All of that runs cold: the kernel cache (`$ZCAM_CACHE_DIR`) is a fresh
 folder with a cap of 0, so no run finds the eigenpairs of another. Last, `deflated_warm`: the
 same time to 1e-3 when the eigenpairs of the operator are in the disk cache (as for the next
@@ -23,6 +26,7 @@ run of a time series, or a sweep's next λ), after one run that put them there.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import tempfile
@@ -102,6 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", default="resampled", choices=["resampled", "sensor"])
     parser.add_argument("--variants", default="lipschitz,deflated,deflated+restart")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--references",
+        type=Path,
+        help="a previous run's --json output: take its reference objectives instead of "
+        "running the 2000-iteration references again (the problem is seeded, so they repeat)",
+    )
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as cache:
         os.environ["ZCAM_CACHE_DIR"] = cache
@@ -111,32 +121,25 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def warm(built, level: float) -> dict[str, object]:
+def to_level(built, variant: str, level: float, limit: int):
+    """Run `variant` until the objective is at or below `level` (at most `limit` iterations)."""
+    return solve(built, variant, limit, callback=lambda k, state: state.report.objective <= level)
+
+
+def warm(built, level: float, limit: int) -> dict[str, object]:
     """Time to `level` with the eigenpairs in the disk cache (a first run stores them)."""
     del os.environ["ZCAM_CACHE_MAX_MB"]
     solve(built, "deflated", 1)
-    result, stamps, _ = solve(
-        built, "deflated", 2000, callback=lambda k, state: state.report.objective <= level
-    )
+    result, stamps, _ = to_level(built, "deflated", level, limit)
     return {
         "setup_s": result.setup_s,
-        "iterations_to_1e-3_of_best_2000": result.iterations,
-        "seconds_to_1e-3_of_best_2000": stamps[-1],
+        "iterations_to_1e-3_of_plain_2000": result.iterations,
+        "seconds_to_1e-3_of_plain_2000": stamps[-1],
     }
 
 
-def measure(args: argparse.Namespace) -> dict[str, object]:
-    built, centres = problem(args.model)
-    figures: dict[str, object] = {
-        "cores": os.cpu_count(),
-        "model": args.model,
-        "scene_shape": list(built.scene.shape),
-        "fft_shape": list(
-            getattr(built.operator, "fft_shape", None) or built.operator.inner.fft_shape
-        ),
-    }
-    values, _ = built.operator.top_eigenpairs(8)
-    figures["eigenvalues_over_top"] = [float(f"{v:.3g}") for v in values / values[0]]
+def reference_runs(built, args: argparse.Namespace, figures: dict[str, object]) -> dict:
+    """Both 2000-iteration runs, the reference objectives, and every variant's times to them."""
     runs = {
         variant: solve(built, variant, args.reference_iterations)
         for variant in ("lipschitz", "deflated")
@@ -145,16 +148,10 @@ def measure(args: argparse.Namespace) -> dict[str, object]:
         "plain_2000": runs["lipschitz"][0].history["objective"][-1],
         "best_2000": min(min(r.history["objective"]) for r, _, _ in runs.values()),
     }
-    figures["reference_objectives"] = references
-    level = references["best_2000"] * (1 + TARGET)
     for variant in args.variants.split(","):
         if variant not in runs:
-            runs[variant] = solve(
-                built,
-                variant,
-                args.reference_iterations,
-                callback=lambda k, state: state.report.objective <= level,
-            )
+            level = references["best_2000"] * (1 + TARGET)
+            runs[variant] = to_level(built, variant, level, args.reference_iterations)
         result, stamps, method = runs[variant]
         objective = np.array(result.history["objective"])
         entry: dict[str, object] = {
@@ -176,13 +173,40 @@ def measure(args: argparse.Namespace) -> dict[str, object]:
             entry = figures[variant]
             if entry[key]:
                 entry[f"fewer_iterations_than_plain_{name}"] = plain / entry[key]
-    deflated, _, _ = solve(
-        built,
-        "deflated",
-        args.reference_iterations,
-        callback=lambda k, state: state.report.objective <= level,
-    )
-    figures["balls_at_1e-3_deflated"] = balls(deflated.volume, built.scene, centres)
+    return references
+
+
+def measure(args: argparse.Namespace) -> dict[str, object]:
+    built, centres = problem(args.model)
+    figures: dict[str, object] = {
+        "cores": os.cpu_count(),
+        "model": args.model,
+        "scene_shape": list(built.scene.shape),
+        "fft_shape": list(
+            getattr(built.operator, "fft_shape", None) or built.operator.inner.fft_shape
+        ),
+    }
+    values, _ = built.operator.top_eigenpairs(8)
+    figures["eigenvalues_over_top"] = [float(f"{v:.3g}") for v in values / values[0]]
+    if args.references:
+        previous = json.loads(args.references.read_text(encoding="utf-8"))
+        references = previous["reference_objectives"]
+        figures["reference_objectives_from"] = str(args.references)
+        plain_level = references["plain_2000"] * (1 + TARGET)
+        result, stamps, _ = to_level(built, "deflated", plain_level, args.reference_iterations)
+        figures["deflated"] = {
+            "setup_s": result.setup_s,
+            "iterations_to_1e-3_of_plain_2000": result.iterations,
+            "seconds_to_1e-3_of_plain_2000": stamps[-1],
+        }
+    else:
+        references = reference_runs(built, args, figures)
+    figures["reference_objectives"] = references
+    for name in references:
+        reached, _, _ = to_level(
+            built, "deflated", references[name] * (1 + TARGET), args.reference_iterations
+        )
+        figures[f"balls_at_1e-3_of_{name}_deflated"] = balls(reached.volume, built.scene, centres)
     load = os.getloadavg()[0]
     for variant in ("lipschitz", "deflated"):
         result, _, _ = solve(built, variant, 50)
@@ -190,7 +214,8 @@ def measure(args: argparse.Namespace) -> dict[str, object]:
         figures[f"{variant}_50_iterations_setup_s"] = result.setup_s
         figures[f"balls_at_50_{variant}"] = balls(result.volume, built.scene, centres)
     figures["load_1min"] = [load, os.getloadavg()[0]]
-    figures["deflated_warm"] = warm(built, level)
+    plain_level = references["plain_2000"] * (1 + TARGET)
+    figures["deflated_warm"] = warm(built, plain_level, args.reference_iterations)
     figures["load_1min_after_warm"] = os.getloadavg()[0]
     return figures
 
