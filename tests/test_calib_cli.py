@@ -322,7 +322,7 @@ def test_report_folder_is_checked_before_the_work(run_dir, tmp_path, capsys, mon
         patch.setattr(workflow, "calibrate", no_fit)
         for report, fragment in (
             (tmp_path / "missing" / "report", "does not exist"),
-            (existing, "already exists; choose another or add --overwrite"),
+            (existing, "already exists; choose another folder or add --overwrite"),
         ):
             out = tmp_path / "cal.json"
             code = cli.main(["calibrate", str(run_dir), "--out", str(out), "--report", str(report)])

@@ -388,3 +388,102 @@ def test_the_profile_recon_block_supplies_bin_roi_tol_and_margin(stack):
         explicit.window.binning == 1
         and explicit.plan.scene.shape[1:] == (explicit.plan.measurement.shape[1:])
     )
+
+
+def _hidden_siblings(folder):
+    return [p.name for p in folder.parent.iterdir() if p.name.startswith(f".{folder.name}.")]
+
+
+def test_out_is_checked_before_any_work(stack, tmp_path, capsys, monkeypatch):
+    """A missing parent, a file, or an existing folder: exit 2, one line naming --out and the
+    path, before the reconstruction is even planned; nothing is written."""
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("the reconstruction was planned before --out was checked")
+
+    monkeypatch.setattr(workflow, "prepare", no_work)
+    (tmp_path / "a-file").write_text("notes\n")
+    (tmp_path / "a-folder").mkdir()
+    for out, fragment in (
+        (tmp_path / "missing" / "vol", f"the folder {tmp_path / 'missing'} does not exist"),
+        (tmp_path / "a-file", "expected a folder, got a file"),
+        (tmp_path / "a-folder", "already exists; choose another folder or add --overwrite"),
+    ):
+        argv = ["-q", "reconstruct", str(stack / "run"), "--calibration", str(stack / "cal.json")]
+        assert zcam([*argv, "--out", str(out)]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"zcam: --out {out}: "), lines
+        assert fragment in lines[0], lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file", "a-folder"]
+    assert (tmp_path / "a-file").read_text() == "notes\n"
+
+
+def test_overwrite_replaces_the_volume_only_once_the_new_one_is_complete(
+    stack, tmp_path, capsys, monkeypatch
+):
+    """A failure or a Ctrl-C while the new volume is being written leaves the old one as it
+    was, byte for byte; a completed --overwrite replaces it whole."""
+    from zcam.rig.storage import volumes
+
+    out = tmp_path / "vol"
+    argv = ["-q", "reconstruct", str(stack / "run"), "--calibration", str(stack / "cal.json")]
+    argv += ["--out", str(out), "--depth-range-mm", "10", "25", "--scene-margin", "0"]
+    assert zcam([*argv, "--iters", "3"]) == 0
+    (out / "notes.txt").write_text("old\n")
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    def failed(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    for broken, code in ((interrupted, 130), (failed, 1)):
+        with monkeypatch.context() as patch:
+            patch.setattr(volumes, "write_slices", broken)
+            assert zcam([*argv, "--iters", "5", "--overwrite"]) == code
+        capsys.readouterr()
+        assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+        assert json.loads((out / "summary.json").read_text())["iterations"] == 3
+        assert _hidden_siblings(out) == []
+    assert zcam([*argv, "--iters", "5", "--overwrite"]) == 0
+    assert json.loads((out / "summary.json").read_text())["iterations"] == 5
+    assert not (out / "notes.txt").exists() and (out / "slices.png").is_file()
+    assert _hidden_siblings(out) == []
+
+
+def test_a_sweep_out_is_checked_before_any_work_and_resume_is_respected(
+    stack, tmp_path, capsys, monkeypatch
+):
+    def no_work(*args, **kwargs):
+        raise AssertionError("the sweep started before --out was checked")
+
+    monkeypatch.setattr("zcam.rig.workflows.sweep.reconstruct_many", no_work)
+    argv = ["-q", "reconstruct", str(stack / "run"), "--calibration", str(stack / "cal.json")]
+    argv += ["--lambda-rel", "0.001,0.01"]
+    (tmp_path / "a-file").write_text("x")
+    (tmp_path / "sweep").mkdir()
+    for extra, fragment in (
+        (["--out", str(tmp_path / "no" / "sweep")], f"--out {tmp_path / 'no' / 'sweep'}: the"),
+        (["--out", str(tmp_path / "a-file")], f"--out {tmp_path / 'a-file'}: expected a folder"),
+        (["--out", str(tmp_path / "sweep")], f"--out {tmp_path / 'sweep'}: already exists"),
+        (["--out", str(tmp_path / "sweep"), "--overwrite"], "--overwrite: only for a single"),
+    ):
+        assert zcam([*argv, *extra]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and fragment in lines[0], lines
+    monkeypatch.undo()
+    # The sweep itself resumes in test_sweep.py; here only that the CLI lets --resume through.
+    finished = []
+    monkeypatch.setattr(
+        "zcam.rig.workflows.sweep.reconstruct_many",
+        lambda *args, **kwargs: finished.append(kwargs["resume"]) or _no_outcome(),
+    )
+    assert zcam([*argv, "--out", str(tmp_path / "sweep"), "--resume", "--json"]) == 0
+    assert finished == [True]
+
+
+def _no_outcome():
+    from zcam.rig.workflows.sweep import SweepOutcome
+
+    return SweepOutcome([], {"tasks": []})

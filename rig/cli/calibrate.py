@@ -114,7 +114,7 @@ def _command(args: argparse.Namespace) -> int:
     check_out(out)
     check_options(args)
     if args.report:
-        check_report_folder(args.report, args.overwrite)
+        check_report_folder(args.report, args.overwrite, option="--report")
     run_dir: Path | int = _acquired_run(args, out) if args.acquire else Path(args.run)
     if isinstance(run_dir, int):
         return run_dir
@@ -164,7 +164,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--second", help="a second run, the source at another depth")
     parser.add_argument("--second-depth-mm", type=float, help="source depth of --second (mm)")
-    parser.add_argument("--report", help="folder for the report plots (must not exist)")
+    parser.add_argument(
+        "--report", help="folder for the report plots (must not exist, unless --overwrite)"
+    )
     parser.add_argument(
         "--overwrite",
         action="store_true",

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from zcam.config.errors import InputError
+from zcam.rig.storage.outputs import check_output_folder
 
 log = logging.getLogger(__name__)
 
@@ -81,12 +82,34 @@ def scene_margin(text: str) -> str | int:
     return value
 
 
+def is_sweep(args: argparse.Namespace, settings: list[dict[str, Any]]) -> bool:
+    """Several runs or settings, or a scheduler named: a sweep into DIR/<run>/<setting>/."""
+    return not (
+        len(args.run) == 1 and len(settings) == 1 and args.scheduler in (None, "sequential")
+    )
+
+
+def check_out(args: argparse.Namespace, sweep: bool) -> None:
+    """Refuse an --out that cannot be written before any work: a file, a missing parent, or an
+    existing folder (unless --overwrite for one volume, --resume for a sweep)."""
+    if args.out is None:
+        if not args.dry_run:
+            raise InputError("--out: required (or --dry-run for the estimate alone)")
+        return
+    if args.dry_run:
+        return
+    if args.resume and not sweep:
+        raise InputError("--resume: only for a sweep (several runs or settings)")
+    if args.overwrite and sweep:
+        raise InputError(
+            "--overwrite: only for a single reconstruction; a sweep keeps its finished volumes "
+            "with --resume, or goes to a new --out"
+        )
+    check_output_folder(args.out, overwrite=args.overwrite, resume=args.resume)
+
+
 def check_paths(args: argparse.Namespace) -> None:
-    """Refuse an existing --out, a missing --calibration and bad numbers before any work."""
-    if args.out is None and not args.dry_run:
-        raise InputError("--out: required (or --dry-run for the estimate alone)")
-    if args.out is not None and args.out.exists() and not args.resume and not args.dry_run:
-        raise InputError(f"--out {args.out}: already exists; choose another folder or remove it")
+    """Refuse a missing --calibration and bad numbers before any work."""
     if args.calibration.is_dir():
         raise InputError(
             f"--calibration {args.calibration}: expected a calibration file (zcam calibrate --out), "
@@ -164,7 +187,7 @@ def _single(args: argparse.Namespace, setting: dict[str, Any]) -> int:
     log.info("estimate: %s", setup.estimate.describe())
     check_memory(setup)
     result = execute(setup, progress=not getattr(args, "quiet", False))
-    result.write(args.out)
+    result.write(args.out, overwrite=args.overwrite)
     summary = {**result.summary, "out": str(args.out)}
     log.info("wrote %s/volume.zarr, projections.png, summary.json", args.out)
     if args.json:
@@ -210,11 +233,11 @@ def _sweep(args: argparse.Namespace, settings: list[dict[str, Any]]) -> int:
 def _command(args: argparse.Namespace) -> int:
     check_paths(args)
     settings = _settings(args)
+    sweep = is_sweep(args, settings)
+    check_out(args, sweep)
     if args.dry_run:
         return _dry_run(args, settings)
-    if len(args.run) == 1 and len(settings) == 1 and args.scheduler in (None, "sequential"):
-        if args.resume:
-            raise InputError("--resume: only for a sweep (several runs or settings)")
+    if not sweep:
         return _single(args, settings[0])
     if args.allow_damaged:
         raise InputError("--allow-damaged: only for a single reconstruction, not a sweep")
@@ -238,7 +261,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--out",
         type=Path,
-        help="output folder (must not exist, unless --resume); a sweep's holds <run>/<setting>/",
+        help="output folder (must not exist, unless --overwrite, or --resume for a sweep); a "
+        "sweep's holds <run>/<setting>/",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out, only once the new volume is complete",
     )
     parser.add_argument(
         "--solver",

@@ -11,7 +11,9 @@
 Each array's attributes give its axes with names, units, offsets and pitches (`axes`), and the
 group carries OME-NGFF 0.5 `multiscales` metadata (scale and translation per axis), so viewers
 place the Cartesian volume in millimetres. The folder is written under a temporary name and
-renamed when complete, so a failure never leaves a half-written OUT.
+renamed when complete, so a failure never leaves a half-written OUT; an existing OUT is refused,
+or with `overwrite` replaced only once the new one is complete (`rig.storage.outputs`), so a
+failure or an interrupt mid-way leaves the old volume as it was.
 
 `Reconstruction` is what such a folder holds, in memory: `Reconstruction.write(OUT)` writes one
 and `open_volume(OUT)` reads one back.
@@ -20,9 +22,7 @@ and `open_volume(OUT)` reads one back.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -32,6 +32,7 @@ import zarr
 
 from zcam.config.errors import InputError
 from zcam.recon.grids import Axis, SceneGrid
+from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
 from zcam.rig.storage.volume_figures import AxesMm, write_projections, write_slices
 
 SUMMARY_SCHEMA_VERSION = 1
@@ -110,8 +111,10 @@ class Reconstruction:
         *,
         truth_mm: np.ndarray | None = None,
         vmax: float | None = None,
+        overwrite: bool = False,
     ) -> Path:
-        """Write the volume folder (see the module docstring); refuse an existing one.
+        """Write the volume folder (see the module docstring); refuse an existing one unless
+        `overwrite`, which replaces it once the new one is complete.
 
         `truth_mm` (K, 3) as (x, y, z) in mm marks known points in the figures; `vmax` puts
         several volumes' figures on one intensity scale.
@@ -125,6 +128,7 @@ class Reconstruction:
             summary={**self.summary, "out": str(folder)},
             truth_mm=None if truth_mm is None else np.asarray(truth_mm, dtype=np.float64),
             vmax=vmax,
+            overwrite=overwrite,
         )
         return Path(folder)
 
@@ -192,19 +196,16 @@ def write_volume_folder(
     summary: dict[str, Any],
     truth_mm: np.ndarray | None = None,
     vmax: float | None = None,
+    overwrite: bool = False,
 ) -> None:
-    """Write OUT atomically (temporary sibling folder, then rename); refuse an existing OUT.
+    """Write OUT atomically (temporary sibling folder, then rename); refuse an existing OUT
+    unless `overwrite`, which swaps the new folder in once it is complete.
 
     `truth_mm` (K, 3) as (x, y, z) marks known points in the figures; `vmax` fixes their
     intensity scale (see `volume_figures`).
     """
-    out = Path(out)
-    if out.exists():
-        raise InputError(f"{out}: already exists; choose another --out or remove it")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"{out}: the folder {parent} does not exist")
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
+    out = check_output_folder(out, option="out", overwrite=overwrite)
+    staging = staging_folder(out)
     try:
         group = zarr.open_group(str(staging / "volume.zarr"), mode="w")
         cartesian_records = cartesian_axes_records(axes_mm)
@@ -229,7 +230,7 @@ def write_volume_folder(
         (staging / "summary.json").write_text(
             json.dumps(payload, indent=2, default=_jsonable) + "\n"
         )
-        os.replace(staging, out)
+        move_into_place(staging, out, overwrite=overwrite)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

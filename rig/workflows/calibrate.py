@@ -18,6 +18,7 @@ registration: a polynomial needs more usable positions than it has terms.
 from __future__ import annotations
 
 import math
+import shutil
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -40,6 +41,7 @@ from zcam.config.profile import Profile
 from zcam.config.sim import PointsScene
 from zcam.recon.masks import Mask, mask_from_settings
 from zcam.rig.engine import RunState
+from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
 from zcam.rig.storage.runs import Run, open_run
 from zcam.rig.workflows.acquire import ProfileSource, as_profile, run_acquisition, stopped_error
 
@@ -274,20 +276,12 @@ def calibrate(
     )
 
 
-def check_report_folder(folder: str | Path, overwrite: bool = False) -> Path:
+def check_report_folder(
+    folder: str | Path, overwrite: bool = False, option: str = "report"
+) -> Path:
     """Refuse a report folder that cannot be written, before any work: its parent must exist,
-    and an existing folder only with `overwrite` (a file never)."""
-    folder = Path(folder)
-    parent = folder.parent if str(folder.parent) else Path(".")
-    if folder.exists() and not folder.is_dir():
-        raise InputError(f"{folder}: expected a folder for the report, got a file")
-    if folder.exists() and not overwrite:
-        raise InputError(
-            f"{folder}: the report folder already exists; choose another or add --overwrite"
-        )
-    if not parent.is_dir():
-        raise InputError(f"{folder}: the report folder's parent {parent} does not exist")
-    return folder
+    and an existing folder only with `overwrite` (a file never); `option` names it."""
+    return check_output_folder(folder, option=option, overwrite=overwrite)
 
 
 def write_report(calibration: Calibration, folder: str | Path, overwrite: bool = False) -> Path:
@@ -295,12 +289,10 @@ def write_report(calibration: Calibration, folder: str | Path, overwrite: bool =
 
     For a measured calibration the report also shows the worst-fitting frames of its run
     against the fitted template (the run named in the calibration's inputs). The folder is
-    built under a temporary sibling name and renamed into place, so a failure leaves no half
-    report; an existing folder is refused unless `overwrite`, which replaces it whole.
+    built under a temporary sibling name and moved into place (`rig.storage.outputs`), so a
+    failure leaves no half report; an existing folder is refused unless `overwrite`, which
+    replaces it whole once the new one is complete.
     """
-    import shutil
-    import tempfile
-
     from zcam.calib.report import write_report as write_plots
 
     folder = check_report_folder(folder, overwrite)
@@ -313,17 +305,10 @@ def write_report(calibration: Calibration, folder: str | Path, overwrite: bool =
         images = residual_images(
             stack, run_mask(run), calibration, WORST_FRAMES, calibration.inputs.get("wavelength_mm")
         )
-    parent = folder.parent if str(folder.parent) else Path(".")
-    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=parent))
+    staging = staging_folder(folder)
     try:
         write_plots(calibration, staging, images)
-        if folder.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=parent))
-            folder.rename(old / folder.name)
-            staging.rename(folder)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            staging.rename(folder)
+        move_into_place(staging, folder, overwrite=overwrite)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
