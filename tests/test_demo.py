@@ -12,6 +12,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 # The whole demo as a subprocess.
@@ -64,6 +65,33 @@ def test_reconstruction_finds_every_ball_near_the_truth(demo):
         dz, dy, dx = ball["offset_voxels"]
         assert ball["found"], ball
         assert abs(dy) <= 1.5 and abs(dx) <= 1.5 and abs(dz) <= 2, ball
+
+
+def test_the_scene_holds_every_ball_with_the_pad_and_is_far_smaller_than_auto(demo):
+    """The demo reconstructs on the scene its truth needs, and says so; the volume's own grid
+    (read back from the folder) holds every ball's edge with the promised voxels to spare."""
+    from zcam.recon.evaluate import true_indices
+    from zcam.rig.storage.volumes import open_volume
+
+    out, result = demo
+    scene = json.loads((out / "demo.json").read_text())["scene"]
+    volume = open_volume(out / "volume")
+    assert volume.summary["scene_margin"] == scene["margin_voxels"]
+    assert list(volume.model_volume.shape) == scene["shape"]
+    assert scene["margin_voxels"] < scene["auto_margin_voxels"] // 10
+    profile = json.loads((out / "volume" / "summary.json").read_text())
+    assert profile["scene_shape"] == scene["shape"]
+    balls = np.array([b["centre_mm"] for b in json.loads((out / "demo.json").read_text())["balls"]])
+    radius_mm = 0.1
+    for sign in (-1, 1):
+        edges = balls + sign * np.array([radius_mm, radius_mm, 0.0]) * balls[:, 2:] / (
+            balls[:, 2:] - radius_mm
+        )
+        index = true_indices(edges, volume.scene_grid)[:, 1:]
+        room = np.minimum(index, np.array(scene["shape"][1:]) - 1 - index)
+        assert room.min() >= scene["pad_voxels"] - 1e-9, room
+    assert f"--scene-margin {scene['margin_voxels']}" in result.stdout
+    assert f"auto would be {scene['auto_margin_voxels']} a side" in result.stdout
 
 
 def test_calibration_recovers_the_simulated_gap_at_stage_zero(demo):

@@ -1,8 +1,9 @@
 """`zcam demo [--out DIR] [--quick]`: the whole job on the bundled simulated rig, start to finish.
 
 It acquires a point-source stack, calibrates the (deliberately imperfect) stage, acquires the
-paper's five 0.2 mm balls, reconstructs them and compares the volume with the simulator's
-truth. The profiles used are written to DIR/profiles, so every step can be rerun by hand
+paper's five 0.2 mm balls, reconstructs them (on a scene that holds every ball with 8 voxels to
+spare, which the summary states, instead of the `--scene-margin auto` default) and compares the
+volume with the simulator's truth. The profiles used are written to DIR/profiles, so every step can be rerun by hand
 (`zcam acquire DIR/profiles/scene.toml …`). `--quick` uses 16 positions and 20 iterations; the
 full demo the profile's 64 positions and its iterations. Progress and timings go to stderr;
 the final table and where the outputs are go to stdout.
@@ -33,6 +34,12 @@ def _print_summary(summary: dict[str, Any]) -> None:
             f"{k:4d}  ({x:+5.2f}, {y:+5.2f}, {z:5.2f})   {voxels}   {micrometres}   "
             f"{ball['axial_fwhm_voxels']:5d} {ball['axial_fwhm_um']:8.0f}"
         )
+    scene = summary["scene"]
+    print(
+        f"scene: {'×'.join(map(str, scene['shape']))} voxels (z̃, ỹ, x̃), "
+        f"--scene-margin {scene['margin_voxels']}: every ball with {scene['pad_voxels']} voxels "
+        f"to spare (the default auto would be {scene['auto_margin_voxels']} a side)"
+    )
     outputs = summary["outputs"]
     print(
         f"volume: {outputs['volume']}/volume.zarr   projections: {outputs['volume']}/projections.png"

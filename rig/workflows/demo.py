@@ -9,8 +9,16 @@ In order, each step through the same Python API as its own command:
 2. calibrate it (`calibrate` and `write_report`, as `zcam calibrate --report`);
 3. acquire the scene stack (the sim profile: the paper's five balls);
 4. resample it with the calibrated gaps and drift, reconstruct, and write the volume and its
-   projection images (`reconstruct`, as `zcam reconstruct`);
+   projection images (`reconstruct`, as `zcam reconstruct`) on the scene the demo knows it
+   needs (`truth_scene`);
 5. compare the volume with the simulator's truth: where each ball shows, in voxels.
+
+The demo knows its scene, so it reconstructs on a scene that holds every ball with
+`TRUTH_PAD_VOXELS` to spare (`--scene-margin N` with N from `truth_scene`: 8 a side on the
+bundled rig) instead of the command's default `auto`, which holds every point whose shadow could
+reach the sensor (200 a side here, a 15× larger scene and about 5× the time per iteration, for
+a scene that has nothing out there). Its summary says which scene it used, and what `auto` would
+have been.
 
 The profiles used are written to DIR/profiles, so every step can be rerun by hand. `--quick`
 uses 16 positions and 20 iterations (for CI); the full demo the profile's 64 positions and its
@@ -33,10 +41,11 @@ from zcam.config.errors import InputError
 from zcam.config.profile import Profile, load_profile
 from zcam.config.sim import SpheresScene
 from zcam.recon.evaluate import locate_points
+from zcam.recon.reconstruct import auto_scene_margin
 from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows.acquire import acquire
 from zcam.rig.workflows.calibrate import calibrate, write_report
-from zcam.rig.workflows.reconstruct import reconstruct
+from zcam.rig.workflows.reconstruct import prepare, reconstruct
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +56,8 @@ QUICK_ITERATIONS = 20
 CALIBRATION_PROFILE = "sim-point"
 SCENE_PROFILE = "sim"
 STEPS = 5
+TRUTH_PAD_VOXELS = 8
+"""Voxels the demo's scene keeps beyond the outermost ball's edge, on each side."""
 
 
 def _quick(profile: Profile) -> Profile:
@@ -89,14 +100,47 @@ def _step(number: int, title: str, work: Callable[[], object], timings: dict[str
     log.info("[%d/%d] %s: %.1f s", number, STEPS, title, timings[title])
 
 
-def scene_centres_mm(profile: Profile) -> np.ndarray:
-    """The (x, y, z) mm centres of the profile's simulated balls, shape (K, 3)."""
+def _spheres(profile: Profile) -> SpheresScene:
     scene = profile.sim.scene if profile.sim is not None else None
     if not isinstance(scene, SpheresScene):
         raise InputError(
             f"{profile.description}: expected a [sim.scene] of spheres to compare with"
         )
-    return np.asarray(scene.centres_mm, dtype=np.float64)
+    return scene
+
+
+def scene_centres_mm(profile: Profile) -> np.ndarray:
+    """The (x, y, z) mm centres of the profile's simulated balls, shape (K, 3)."""
+    return np.asarray(_spheres(profile).centres_mm, dtype=np.float64)
+
+
+def truth_scene(
+    run: Path, calibration: Path, profile: Profile, pad_voxels: int = TRUTH_PAD_VOXELS
+) -> dict[str, Any]:
+    """The scene margin (voxels a side) that holds every ball of `profile` with `pad_voxels`
+    to spare, and what `auto` would take, from the planned grids of `run` (nothing is read).
+
+    A ball of radius r at (x, y, z) spans x̃ ∈ x/z ± r/(z − r) (and ỹ alike); the margin is
+    how far the farthest ball's edge lies past the measurement's own extent, plus the pad.
+    """
+    setup = prepare(run, calibration, scene_margin=0)
+    scene = setup.plan.scene
+    centres = scene_centres_mm(profile)
+    radius_mm = float(_spheres(profile).diameter_mm) / 2
+    reach = radius_mm / (centres[:, 2] - radius_mm)
+    beyond = 0
+    for axis, column in ((scene.x_tilde_y, 1), (scene.x_tilde_x, 0)):
+        centre = centres[:, column] / centres[:, 2]
+        end = axis.start + axis.step * (axis.count - 1)
+        below = (axis.start - np.min(centre - reach)) / axis.step
+        above = (np.max(centre + reach) - end) / axis.step
+        beyond = max(beyond, int(np.ceil(max(below, above, 0.0))))
+    auto = auto_scene_margin(setup.mask, setup.plan.measurement, setup.depth_range_mm[0])
+    return {
+        "margin_voxels": beyond + pad_voxels,
+        "pad_voxels": pad_voxels,
+        "auto_margin_voxels": max(auto),
+    }
 
 
 def evaluate_against_truth(volume_dir: Path, profile: Profile) -> list[dict[str, Any]]:
@@ -145,11 +189,23 @@ def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> 
     calibration_json = out / "calibration.json"
     timings: dict[str, float] = {}
     balls: list[dict[str, Any]] = []
+    scene: dict[str, Any] = {}
 
     def calibrate_step() -> None:
         calibration = calibrate(paths["calibration-run"], source_depth_mm=SOURCE_DEPTH_MM)
         calibration.write(calibration_json)
         write_report(calibration, paths["calibration-report"])
+
+    def reconstruct_step() -> None:
+        scene.update(truth_scene(paths["scene-run"], calibration_json, scene_profile))
+        result = reconstruct(
+            paths["scene-run"],
+            calibration_json,
+            scene_margin=scene["margin_voxels"],
+            progress=progress,
+        )
+        result.write(paths["volume"], truth_mm=scene_centres_mm(scene_profile))
+        scene["shape"] = list(result.summary["scene_shape"])
 
     steps = (
         (
@@ -161,12 +217,7 @@ def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> 
             "acquire the scene stack",
             lambda: acquire(scene_toml, paths["scene-run"], progress=progress),
         ),
-        (
-            "resample and reconstruct",
-            lambda: reconstruct(paths["scene-run"], calibration_json, progress=progress).write(
-                paths["volume"], truth_mm=scene_centres_mm(scene_profile)
-            ),
-        ),
+        ("resample and reconstruct", reconstruct_step),
         (
             "compare with the truth",
             lambda: balls.extend(evaluate_against_truth(paths["volume"], scene_profile)),
@@ -179,6 +230,7 @@ def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> 
         "quick": quick,
         "timings_s": timings,
         "total_s": sum(timings.values()),
+        "scene": scene,
         "balls": balls,
         "outputs": {k: str(v) for k, v in paths.items()} | {"calibration": str(calibration_json)},
     }
