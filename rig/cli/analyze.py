@@ -7,8 +7,8 @@ defaults, the paper's configuration (114 × 171 pixels of 0.0768 mm, gaps 5–10
 uniform in 1/gap, scene depths 5–10 mm), and the masks the paper's. Masks are named as in
 `zcam.recon.masks.mask_from_name`, optionally with a pitch: `mseq-2-4@0.1`.
 
-A one-line summary per mask (or analysis.json with `--json`) goes to stdout, progress to
-stderr unless `-q`. An `--out` folder this command created is removed again when the analysis
+A one-line summary per mask (or analysis.json with `--json`) goes to stdout, progress (the
+`zcam.recon.analysis` logger) to stderr unless `-q`. An `--out` folder this command created is removed again when the analysis
 fails or is interrupted.
 """
 
@@ -16,16 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from zcam.config.errors import InputError
 
 PAPER_MASKS_HELP = "pinhole, stereo, mseq-2-4@0.1 and mseq-2-8 (at 0.03 mm)"
-
-
-def _say(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
 
 
 def _command(args: argparse.Namespace) -> int:
@@ -62,7 +57,6 @@ def _command(args: argparse.Namespace) -> int:
         falloff=args.falloff,
         planes=args.planes,
         noise_floor=args.noise_floor,
-        progress=None if getattr(args, "quiet", False) else _say,
     )
     results.write(out)
     summary = results.summary

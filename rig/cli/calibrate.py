@@ -28,12 +28,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import logging
 from pathlib import Path
 
 from zcam.config.errors import InputError
 from zcam.rig.cli.acquire import report_stopped, resume_hint, show_progress
 from zcam.rig.errors import AcquisitionStopped
+
+log = logging.getLogger(__name__)
 
 
 def check_out(out: Path) -> None:
@@ -98,7 +100,7 @@ def _acquired_run(args: argparse.Namespace, out: Path) -> Path | int:
     except AcquisitionStopped as error:
         hint = f"{resume_hint(args.acquire, run_dir)}, then zcam calibrate {run_dir} --out …"
         return report_stopped(error, hint)
-    print(f"{run_dir}: acquired", file=sys.stderr)
+    log.info("%s: acquired", run_dir)
     return run_dir
 
 
@@ -143,7 +145,7 @@ def _command(args: argparse.Namespace) -> int:
     else:
         for key, value in figures.items():
             print(f"{key}: {value}")
-    print(f"{out}: written", file=sys.stderr)
+    log.info("%s: written", out)
     return 0
 
 

@@ -76,9 +76,15 @@ def _check(args: argparse.Namespace) -> int:
     if lines:
         raise ProfileError(lines)
     low, high = plan.soft_limits_mm
+    duration_s = profile_duration_s(profile, plan.events)
+    if args.json:
+        checked = {"profile": str(args.file), "ok": True}
+        checked |= {"events": len(plan.events), "soft_limits_mm": [low, high]}
+        print(json.dumps(checked | {"duration_s": duration_s}, indent=2))
+        return 0
     print(
         f"{args.file}: ok; {len(plan.events)} events inside the soft limits [{low}, {high}] mm, "
-        f"about {profile_duration_s(profile, plan.events):.1f} s",
+        f"about {duration_s:.1f} s",
         file=sys.stderr,
     )
     return 0
@@ -132,6 +138,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "line per problem",
     )
     check.add_argument("file", help="profile name or path to a .toml file")
+    check.add_argument(
+        "--json", action="store_true", help="print the check's result as JSON (problems: stderr)"
+    )
     check.set_defaults(func=_check)
     copy = commands.add_parser(
         "copy", help="copy a bundled profile (comments included) to a file to edit"
