@@ -47,7 +47,7 @@ def scale_title(model: ScaleModel) -> str:
         f"gap D = D0 + g·s:  D0 (gap at stage reading 0) = "
         f"{_pm(model.gap_at_stage_zero_mm, model.gap_at_stage_zero_sigma_mm, 4)} mm,\n"
         f"g (gap per mm of stage) = {_pm(model.gap_per_stage_mm, model.gap_per_stage_sigma, 5)}\n"
-        f"{depth};  scale residual RMS {model.residual_rms:.2e}"
+        f"{depth};  scale residual RMS {model.residual_rms * 1e6:.1f} ppm"
     )
 
 
@@ -152,16 +152,17 @@ def residual_figure(image: ResidualImage, index: int, cal: Calibration) -> Any:
         ("model: mask at fitted scale and drift", image.model, "gray", low, high),
         ("frame − model", image.residual, "RdBu_r", -limit, limit),
     )
-    for ax, (title, data, cmap, vmin, vmax) in zip(axes, panels, strict=True):
+    labels = ("mask transmission", "mask transmission", "frame − model (transmission)")
+    for ax, (title, data, cmap, vmin, vmax), label in zip(axes, panels, labels, strict=True):
         shown = ax.imshow(data, cmap=cmap, vmin=vmin, vmax=vmax, interpolation="nearest")
-        fig.colorbar(shown, ax=ax, label="mask transmission", shrink=0.85)
+        fig.colorbar(shown, ax=ax, label=label, shrink=0.85)
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("column (px)")
     axes[0].set_ylabel("row (px)")
     fig.suptitle(
         f"frame {index}: gap {cal.gaps_mm[index]:.4f} mm, scale {cal.scale[index]:.6f}, "
         f"drift ({cal.drift_px[index, 0]:.2f}, {cal.drift_px[index, 1]:.2f}) px, "
-        f"fit residual {cal.residual[index]:.3e}",
+        f"fit residual RMS {cal.residual[index]:.2e} (transmission)",
         fontsize=10,
     )
     fig.tight_layout()

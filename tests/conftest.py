@@ -10,12 +10,18 @@ services set it; empty, `0`, `false` and `no` count as unset) and is skipped oth
 message naming the path and ZCAM_FIXTURES either way.
 
 An autouse check fails every test in which a simulated sensor reached the mask (true gap ≤ 0).
+
+Figures that tests draw (projections.png, slices.png, the calibration report's scale.png,
+drift.png and residual_*.png) are kept for people to look at: `keep_figure(png, name)` checks
+that the PNG decodes and is drawn, and copies it as `name` into `$ZCAM_TEST_FIGURES` when that
+is set, else `test-figures/` at the repository root (ignored by git).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import NoReturn
@@ -74,6 +80,32 @@ def load_fixture(fixtures_dir: Path) -> Callable[[str], dict[str, np.ndarray]]:
             return {key: archive[key] for key in archive.files}
 
     return load
+
+
+def kept_figures_folder() -> Path:
+    """`$ZCAM_TEST_FIGURES` if set, else `test-figures/` at the repository root."""
+    configured = os.environ.get("ZCAM_TEST_FIGURES")
+    return Path(configured) if configured else PROJECT / "test-figures"
+
+
+@pytest.fixture(scope="session")
+def keep_figure() -> Callable[[Path, str], np.ndarray]:
+    """`keep_figure(png, name)`: the decoded RGB(A) image (rows, columns, channels) of a PNG a
+    test wrote, after checking it is drawn (not one colour), copied as `name` into the figures
+    folder (`kept_figures_folder`)."""
+    import matplotlib.image
+
+    folder = kept_figures_folder()
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def keep(png: Path, name: str) -> np.ndarray:
+        image = np.asarray(matplotlib.image.imread(png))
+        assert image.ndim == 3 and image.shape[2] in (3, 4), (png, image.shape)
+        assert np.ptp(image[..., :3]) > 0.5, f"{png}: one colour"
+        shutil.copyfile(png, folder / name)
+        return image
+
+    return keep
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import itertools
 import os
 import re
 import shutil
@@ -206,13 +205,13 @@ def test_acquire_checks_the_plan_and_the_folder_before_any_device(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
 
 
-def test_the_figures_slice_through_the_brightest_voxel_and_span_every_depth(tmp_path):
+def test_the_figures_slice_through_the_brightest_voxel_and_cover_every_depth(tmp_path):
     from zcam.rig.storage.volume_figures import slice_positions
 
     volume = np.zeros((40, 6, 7), dtype=np.float32)
     volume[17, 2, 5] = 3.0
-    peak, planes = slice_positions(volume, 12)
+    peak, slabs = slice_positions(volume, 12)
     assert peak == (17, 2, 5)
-    assert planes[0] == 0 and planes[-1] == 39 and len(planes) == 12
-    assert all(b - a in (3, 4) for a, b in itertools.pairwise(planes))
-    assert slice_positions(volume[:5], 12)[1] == [0, 1, 2, 3, 4]
+    assert [k for slab in slabs for k in slab] == list(range(40)) and len(slabs) == 12
+    assert {len(slab) for slab in slabs} == {3, 4}
+    assert slice_positions(volume[:5], 12)[1] == [range(k, k + 1) for k in range(5)]

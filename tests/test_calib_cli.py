@@ -209,7 +209,9 @@ def test_acquire_refuses_a_profile_without_a_point_source_before_moving(tmp_path
     assert "taken: already exists" in capsys.readouterr().err
 
 
-def test_report_figures_explain_the_fit_with_uncertainties_and_gap_axes(run_dir, tmp_path):
+def test_report_figures_explain_the_fit_with_uncertainties_and_gap_axes(
+    run_dir, tmp_path, keep_figure
+):
     """The figures as a reader sees them: D0 and g explained with value ± σ, the gap on the x
     axis, labelled residual axes, and the worst frames' frame and model beside their residual
     (checked against a template rendered here at the calibrated scale and drift)."""
@@ -259,7 +261,7 @@ def test_report_figures_explain_the_fit_with_uncertainties_and_gap_axes(run_dir,
         plt.close(fig)
     written = report.write_report(cal, tmp_path / "report", images)
     for name in ("scale.png", "drift.png", *(f"residual_{k}.png" for k in images)):
-        assert plt.imread(tmp_path / "report" / name).std() > 0  # drawn, not blank
+        keep_figure(tmp_path / "report" / name, f"calibration-{name}")  # drawn, not blank
     summary = json.loads((tmp_path / "report" / "summary.json").read_text())
     assert summary["models"]["scale"]["gap_per_stage_sigma"] == model.gap_per_stage_sigma
     assert {p.name for p in written} >= {f"residual_{k}.png" for k in images}

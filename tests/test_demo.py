@@ -94,6 +94,31 @@ def test_the_scene_holds_every_ball_with_the_pad_and_is_far_smaller_than_auto(de
     assert f"auto would be {scene['auto_margin_voxels']} a side" in result.stdout
 
 
+def _cyan_pixels(image):
+    """Pixels of the truth marks' colour (cyan; the magma colourmap has none)."""
+    red, green, blue = image[..., 0], image[..., 1], image[..., 2]
+    return int(np.count_nonzero((red < 0.3) & (green > 0.7) & (blue > 0.7)))
+
+
+def test_the_figures_are_drawn_and_kept_for_the_closing_note(demo, keep_figure):
+    """projections.png, slices.png and the calibration report, copied to the test figures
+    folder: each decodes at its drawn size, with the truth marked on the volume figures."""
+    out, _ = demo
+    projections = keep_figure(out / "volume" / "projections.png", "demo-projections.png")
+    assert projections.shape[:2] == (528, 1650)  # 15 × 4.8 in at 110 dpi
+    slices = keep_figure(out / "volume" / "slices.png", "demo-slices.png")
+    assert slices.shape[:2] == (810, 1620)  # the slices and two rows of six slabs, 90 dpi
+    # Five circles in each of the three projections; in slices.png, the one ball in each
+    # slice through the brightest voxel and each ball once in the gallery of slabs.
+    assert _cyan_pixels(projections) > 15 * 20 and _cyan_pixels(slices) > 8 * 15
+    report = out / "calibration-report"
+    for png in sorted(report.glob("*.png")):
+        image = keep_figure(png, f"demo-{png.name}")
+        assert image.shape[0] >= 450 and image.shape[1] >= 700, (png.name, image.shape)
+    assert {p.name for p in report.glob("*.png")} >= {"scale.png", "drift.png"}
+    assert len(list(report.glob("residual_*.png"))) == 3
+
+
 def test_calibration_recovers_the_simulated_gap_at_stage_zero(demo):
     out, _ = demo
     truth = json.loads((out / "calibration-run" / "truth.json").read_text())

@@ -89,7 +89,7 @@ def fista_volume(stack):
     return stack / "fista"
 
 
-def test_outputs_hold_the_volume_its_axes_and_the_history(fista_volume):
+def test_outputs_hold_the_volume_its_axes_and_the_history(fista_volume, keep_figure):
     volume, grid = read_model(fista_volume)
     assert volume.shape == grid.shape
     assert grid.x_tilde_x.step == pytest.approx(PITCH_MM / 10.0)  # δ = Δp / D_max
@@ -101,7 +101,10 @@ def test_outputs_hold_the_volume_its_axes_and_the_history(fista_volume):
     assert summary["solver"] == "fista" and summary["iterations"] == 60
     assert len(summary["history"]["objective"]) == 60
     assert summary["history"]["objective"][-1] < summary["history"]["objective"][0]
-    assert (fista_volume / "projections.png").stat().st_size > 10_000
+    projections = keep_figure(fista_volume / "projections.png", "reconstruct-projections.png")
+    assert projections.shape[:2] == (528, 1650)  # 15 × 4.8 in at 110 dpi
+    slices = keep_figure(fista_volume / "slices.png", "reconstruct-slices.png")
+    assert slices.shape[:2] == (810, 1620)  # the slices, then 8 slabs in two rows, at 90 dpi
 
 
 def test_points_are_found_where_they_were(fista_volume):

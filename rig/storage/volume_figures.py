@@ -3,17 +3,21 @@
 Both show the Cartesian density t on its (z, y, x) axes in mm, on one intensity scale per
 figure (0 to `vmax`, default the volume's maximum; pass a common `vmax` to compare volumes, as
 a sweep does), with a colourbar, and x and y at equal aspect. Where the true points are known
-(the demo's simulated scene), they are marked as open circles.
+(the demo's simulated scene), they are marked as open circles: in a projection all of them, in
+a slice or a slab only those within it (a slice: within `TRUTH_SLICE_VOXELS` voxels of its
+plane), so a circle never marks a point the panel cannot show.
 
 - projections.png: maximum-intensity projections along z (x–y), y (x–z) and x (y–z).
 - slices.png: the three orthogonal slices through the brightest voxel, then a gallery of
-  x–y planes at evenly spaced depths, each titled with its depth.
+  contiguous depth slabs that together cover every plane, each panel the maximum over its slab
+  and titled with the slab's depth range, so every object shows in one panel of the gallery.
 
 matplotlib is imported only when a figure is drawn, and never changes the caller's backend.
 """
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +26,8 @@ import numpy as np
 AxesMm = tuple[np.ndarray, np.ndarray, np.ndarray]
 GALLERY_DEPTHS = 12
 GALLERY_COLUMNS = 6
+TRUTH_SLICE_VOXELS = 2.0
+"""A true point is marked on a slice when it lies within this many voxels of the slice plane."""
 COLOURMAP = "magma"
 _VIEWS = {
     # view: (axis collapsed or sliced, horizontal axis, vertical axis)
@@ -84,15 +90,28 @@ def _scale(volume: np.ndarray, vmax: float | None) -> float:
     return vmax if vmax is not None else (peak if peak > 0 else 1.0)
 
 
-def slice_positions(volume: np.ndarray, depths: int) -> tuple[tuple[int, ...], list[int]]:
-    """The brightest voxel's (z, y, x) index, and up to `depths` evenly spaced z planes.
-
-    The planes include the first and the last, in order, without repeats.
-    """
+def slice_positions(volume: np.ndarray, depths: int) -> tuple[tuple[int, ...], list[range]]:
+    """The brightest voxel's (z, y, x) index, and up to `depths` contiguous slabs of z planes
+    that cover every plane once, in order, their sizes differing by at most one."""
     peak = tuple(int(i) for i in np.unravel_index(int(np.argmax(volume)), volume.shape))
     count = min(depths, volume.shape[0])
-    planes = sorted({round(float(k)) for k in np.linspace(0, volume.shape[0] - 1, count)})
-    return peak, planes
+    bounds = np.linspace(0, volume.shape[0], count + 1).round().astype(int)
+    return peak, [range(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+
+
+def _truth_within(
+    truth_mm: np.ndarray | None, axis: int, low_mm: float, high_mm: float
+) -> np.ndarray | None:
+    """The true points whose coordinate along volume axis `axis` (0 z, 1 y, 2 x) lies in
+    [low_mm, high_mm]."""
+    if truth_mm is None:
+        return None
+    coordinate = truth_mm[:, 2 - axis]
+    return truth_mm[(coordinate >= low_mm) & (coordinate <= high_mm)]
+
+
+def _pitch(values: np.ndarray) -> float:
+    return float(values[1] - values[0]) if values.size > 1 else 0.0
 
 
 def write_projections(
@@ -129,7 +148,7 @@ def write_slices(
     vmax: float | None = None,
     depths: int = GALLERY_DEPTHS,
 ) -> None:
-    """Orthogonal slices through the brightest voxel, then x–y planes at evenly spaced depths."""
+    """Orthogonal slices through the brightest voxel, then the maxima of contiguous depth slabs."""
     from matplotlib.figure import Figure
 
     scale = _scale(volume, vmax)
@@ -141,13 +160,19 @@ def write_slices(
         axis = figure.add_subplot(grid[0, 2 * k : 2 * k + 2])
         sliced = _VIEWS[view][0]
         image = np.take(volume, peak[sliced], axis=sliced)
-        shown = _panel(axis, image, axes_mm, view, scale, truth_mm)
         position = float(axes_mm[sliced][peak[sliced]])
+        reach = TRUTH_SLICE_VOXELS * _pitch(axes_mm[sliced])
+        near = _truth_within(truth_mm, sliced, position - reach, position + reach)
+        shown = _panel(axis, image, axes_mm, view, scale, near)
         axis.set_title(f"{_NAMES[sliced]} = {position:.3f} mm (brightest voxel)")
-    for n, plane in enumerate(planes):
+    half = _pitch(axes_mm[0]) / 2
+    for n, slab in enumerate(planes):
         axis = figure.add_subplot(grid[1 + n // GALLERY_COLUMNS, n % GALLERY_COLUMNS])
-        _panel(axis, volume[plane], axes_mm, "xy", scale, None)
-        axis.set_title(f"z = {float(axes_mm[0][plane]):.3f} mm", fontsize=9)
+        near_mm, far_mm = float(axes_mm[0][slab[0]]), float(axes_mm[0][slab[-1]])
+        inside = _truth_within(truth_mm, 0, near_mm - half, far_mm + half)
+        _panel(axis, volume[slab[0] : slab[-1] + 1].max(axis=0), axes_mm, "xy", scale, inside)
+        depths = f"{near_mm:.2f}–{far_mm:.2f} mm" if len(slab) > 1 else f"{near_mm:.2f} mm"
+        axis.set_title(f"max over z {depths}" if len(slab) > 1 else f"z = {depths}", fontsize=9)
     figure.colorbar(shown, ax=figure.axes, label="density t (a.u.)", shrink=0.6)
     figure.suptitle(title)
     figure.savefig(path, dpi=90)
