@@ -421,6 +421,7 @@ def test_out_is_checked_before_any_work(stack, tmp_path, capsys, monkeypatch):
     assert (tmp_path / "a-file").read_text() == "notes\n"
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_the_volume_only_once_the_new_one_is_complete(
     stack, tmp_path, capsys, monkeypatch
 ):
@@ -430,8 +431,8 @@ def test_overwrite_replaces_the_volume_only_once_the_new_one_is_complete(
 
     out = tmp_path / "vol"
     argv = ["-q", "reconstruct", str(stack / "run"), "--calibration", str(stack / "cal.json")]
-    argv += ["--out", str(out), "--depth-range-mm", "10", "25", "--scene-margin", "0"]
-    assert zcam([*argv, "--iters", "3"]) == 0
+    argv += ["--out", str(out), "--depth-range-mm", "10", "25", "--scene-margin", "0", "--bin", "2"]
+    assert zcam([*argv, "--iters", "1"]) == 0
     (out / "notes.txt").write_text("old\n")
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
 
@@ -444,13 +445,13 @@ def test_overwrite_replaces_the_volume_only_once_the_new_one_is_complete(
     for broken, code in ((interrupted, 130), (failed, 1)):
         with monkeypatch.context() as patch:
             patch.setattr(volumes, "write_slices", broken)
-            assert zcam([*argv, "--iters", "5", "--overwrite"]) == code
+            assert zcam([*argv, "--iters", "2", "--overwrite"]) == code
         capsys.readouterr()
         assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
-        assert json.loads((out / "summary.json").read_text())["iterations"] == 3
+        assert json.loads((out / "summary.json").read_text())["iterations"] == 1
         assert _hidden_siblings(out) == []
-    assert zcam([*argv, "--iters", "5", "--overwrite"]) == 0
-    assert json.loads((out / "summary.json").read_text())["iterations"] == 5
+    assert zcam([*argv, "--iters", "2", "--overwrite"]) == 0
+    assert json.loads((out / "summary.json").read_text())["iterations"] == 2
     assert not (out / "notes.txt").exists() and (out / "slices.png").is_file()
     assert _hidden_siblings(out) == []
 

@@ -152,8 +152,8 @@ def write_slices(
     from matplotlib.figure import Figure
 
     scale = _scale(volume, vmax)
-    peak, planes = slice_positions(volume, depths)
-    rows = 1 + -(-len(planes) // GALLERY_COLUMNS)
+    peak, slabs = slice_positions(volume, depths)
+    rows = 1 + -(-len(slabs) // GALLERY_COLUMNS)
     figure = Figure(figsize=(3.0 * GALLERY_COLUMNS, 3.0 * rows), layout="constrained")
     grid = figure.add_gridspec(rows, GALLERY_COLUMNS)
     for k, view in enumerate(_VIEWS):
@@ -166,13 +166,17 @@ def write_slices(
         shown = _panel(axis, image, axes_mm, view, scale, near)
         axis.set_title(f"{_NAMES[sliced]} = {position:.3f} mm (brightest voxel)")
     half = _pitch(axes_mm[0]) / 2
-    for n, slab in enumerate(planes):
+    for n, slab in enumerate(slabs):
         axis = figure.add_subplot(grid[1 + n // GALLERY_COLUMNS, n % GALLERY_COLUMNS])
         near_mm, far_mm = float(axes_mm[0][slab[0]]), float(axes_mm[0][slab[-1]])
         inside = _truth_within(truth_mm, 0, near_mm - half, far_mm + half)
         _panel(axis, volume[slab[0] : slab[-1] + 1].max(axis=0), axes_mm, "xy", scale, inside)
-        depths = f"{near_mm:.2f}–{far_mm:.2f} mm" if len(slab) > 1 else f"{near_mm:.2f} mm"
-        axis.set_title(f"max over z {depths}" if len(slab) > 1 else f"z = {depths}", fontsize=9)
+        label = (
+            f"max over z {near_mm:.2f}–{far_mm:.2f} mm"
+            if len(slab) > 1
+            else f"z = {near_mm:.2f} mm"
+        )
+        axis.set_title(label, fontsize=9)
     figure.colorbar(shown, ax=figure.axes, label="density t (a.u.)", shrink=0.6)
     figure.suptitle(title)
     figure.savefig(path, dpi=90)
