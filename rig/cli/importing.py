@@ -16,12 +16,13 @@ Where values come from, first found wins:
 - pixel pitch: `--pixel-pitch-mm`; the source; an explicitly given `--profile`. The default
   profile's pitch is never taken, since nothing ties it to foreign frames;
 - mask: `--mask NAME` or `--mask-cells FILE` (.npy, .png, .tif); the source's `mask_cells`; an
-  explicitly given `--profile`'s mask (never the default profile's). Cells are copied into the run
-  as `mask_cells.tif` (transmission = value / max) and the run's profile points at it with a path
-  relative to the run folder;
+  explicitly given `--profile`'s mask. The default profile's mask is never taken, for the same
+  reason. Cells are copied into the run as `mask_cells.tif` (transmission = value / max) and the
+  run's profile points at it with a path relative to the run folder;
 - everything else: the profile (default: the bundled `sim`), less its `[sim]` block.
 
-A source lacking gaps, a pixel pitch or a mask is refused in one line naming all it lacks.
+A source lacking gaps, a pixel pitch or a mask is refused in one line naming all it lacks (for
+an .npz, the keys it lacks and the keys it has).
 
 The stored frames are in ascending gap, oriented so that rows grow with +y and columns with +x
 (DESIGN.md §2): `--transpose` swaps the source's rows and columns, then `--flip-x` reverses

@@ -1,36 +1,16 @@
 """Turn a z-stack taken elsewhere into a regular run folder (`zcam import`).
 
-SOURCE is read by `zcam.rig.storage.importers` (OME-TIFF, multi-page TIFF, .npz, or a folder of frames).
-The run is what `zcam acquire` writes (`zcam.rig.storage`): frames.zarr, journal.jsonl and run.json,
-with status `completed`, a session of kind `import`, and an `imported` block naming the source,
-its format, the sha256 of every file read and where each value came from. `zcam calibrate`,
-`reconstruct`, `export` and `inspect` use it unchanged.
-
-Where values come from, first found wins:
-- gaps: `--gaps-mm FILE` (a folder's `file,gap_mm` CSV, else one gap per line); the source's
-  gaps; the source's stage readings (OME `PositionZ`) through the profile's D = D0 + g·s;
-- pixel pitch: `--pixel-pitch-mm`; the source; an explicitly given `--profile`. The default
-  profile's pitch is never taken, since nothing ties it to foreign frames;
-- mask: `--mask NAME` or `--mask-cells FILE` (.npy, .png, .tif); the source's `mask_cells`; an
-  explicitly given `--profile`'s mask. The default profile's mask is never taken, for the same
-  reason. Cells are copied into the run as `mask_cells.tif` (transmission = value / max) and the
-  run's profile points at it with a path relative to the run folder;
-- everything else: the profile (default: the bundled `sim`), less its `[sim]` block.
+What the command does, for its user: where each value comes from (first found wins: the
+options, then the source, then an explicitly given profile, never the default profile's pitch
+or mask), how the stored frames are oriented, their stage read-backs, and that nothing is left
+half-written, is written once, in `zcam import --help` (the docstring of `zcam.rig.cli.importing`).
+This module implements it: `import_stack` is the Python API, `import_request` the work.
 
 A source that lacks gaps, a pixel pitch or a mask with nothing given in their place is refused
 with one line that names everything it lacks at once (`check_complete`); for an `.npz` the line
 speaks of its keys (`gaps_mm`, `pixel_pitch_mm`, `mask_cells` with `mask_pitch_mm`) and lists
-the keys it has.
-
-The stored frames are in ascending gap, oriented so that rows grow with +y and columns with +x
-(DESIGN.md §2): `--transpose` swaps the source's rows and columns, then `--flip-x` reverses
-columns and `--flip-y` rows. Each frame's stage read-back is the source's stage reading, or
-s = (D − D0)/g for a source that gives gaps, so calibrations evaluated at read-backs agree with
-the gaps. Frames keep their dtype (float64 becomes float32).
-
-Nothing is left half-written: the run is built in a temporary sibling folder and renamed to RUN
-only when complete, after every source file has been hashed again and found unchanged; any
-failure removes it.
+the keys it has. The run is built in a temporary sibling folder and renamed into place only when
+complete, after every source file has been hashed again and found unchanged.
 """
 
 from __future__ import annotations
