@@ -320,20 +320,25 @@ def test_report_folder_is_checked_before_the_work(run_dir, tmp_path, capsys, mon
     existing = tmp_path / "report"
     existing.mkdir()
     (existing / "stale.png").write_bytes(b"old")
+    (tmp_path / "a-file").write_text("notes\n")
     with monkeypatch.context() as patch:
         patch.setattr(workflow, "calibrate", no_fit)
         for report, fragment in (
-            (tmp_path / "missing" / "report", "does not exist"),
+            (tmp_path / "missing" / "report", f"the folder {tmp_path / 'missing'} does not exist"),
+            (tmp_path / "a-file", "expected a folder, got a file"),
             (existing, "already exists; choose another folder or add --overwrite"),
         ):
             out = tmp_path / "cal.json"
             code = cli.main(["calibrate", str(run_dir), "--out", str(out), "--report", str(report)])
             lines = capsys.readouterr().err.strip().splitlines()
             assert code == 2 and len(lines) == 1 and fragment in lines[0], lines
+            assert lines[0].startswith(f"zcam: --report {report}: "), lines
             assert not out.exists()
     assert not (tmp_path / "missing").exists()
+    assert (tmp_path / "a-file").read_text() == "notes\n"
     argv = ["-q", "calibrate", str(run_dir), "--out", str(tmp_path / "cal.json")]
     assert cli.main([*argv, "--report", str(existing), "--overwrite"]) == 0
     written = {p.name for p in existing.iterdir()}
     assert "stale.png" not in written and {"scale.png", "drift.png", "summary.json"} <= written
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    assert (tmp_path / "a-file").is_file()

@@ -47,7 +47,7 @@ def check_out(out: Path) -> None:
             f"--out {out}: already exists (reconstructions may refer to it); choose another name"
         )
     if not out.parent.is_dir():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+        raise InputError(f"--out {out}: the folder {out.parent} does not exist")
 
 
 def check_options(args: argparse.Namespace) -> None:
