@@ -4,7 +4,7 @@
         [--solver tikhonov|fista|tv] [--lambda X] [--iters N] [--tol T]
         [--planes all|farthest|i,j,k] [--depth-range-mm A B] [--model sensor|resampled]
         [--kernel mask|psf] [--bin N] [--roi X Y W H] [--scene-margin auto|N]
-        [--dry-run] [--json]
+        [--overwrite] [--dry-run] [--json]
     zcam reconstruct RUN [RUN …] --calibration C --out DIR --lambda-rel 0.001,0.003,0.01
         [--solver fista,tikhonov] [--model sensor,resampled] [--scheduler tcp://host:8786]
         [--resume]
@@ -15,7 +15,11 @@ depth range, binning, region of interest, scene margin) come from the run's prof
 block. `--kernel psf` builds the kernel from the calibration's own point-source run, which
 captures diffraction and fabrication errors that the ideal mask misses. `--planes` reconstructs
 from a subset of the frames, as a static sensor would see them. VOLUME holds volume.zarr
-(napari opens it), projections.png and summary.json.
+(napari opens it), projections.png, slices.png and summary.json.
+
+VOLUME is checked before any work: its parent must exist, and it must not exist (a file never)
+unless `--overwrite`, which replaces the old volume only once the new one is complete, so a
+failure or Ctrl-C mid-way leaves the old one as it was.
 
 Before it allocates anything large, the command prints its estimate of the peak memory and the
 time, and refuses (exit 2) when the memory is not there, naming a binning that fits;
