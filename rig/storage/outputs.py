@@ -35,8 +35,9 @@ def check_output_folder(
 ) -> Path:
     """Refuse an output folder that cannot be written, before any work.
 
-    `option` names it in the message (`--out`, `--report`); `overwrite` allows an existing
-    folder to be replaced, `resume` one to be continued.
+    `option` names it in the message: a command-line option (`--out`, `--report`), or the
+    Python argument (`out`); `overwrite` allows an existing folder to be replaced, `resume` one
+    to be continued.
     """
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
@@ -44,9 +45,9 @@ def check_output_folder(
     if not _parent(folder).is_dir():
         raise InputError(f"{option} {folder}: the folder {_parent(folder)} does not exist")
     if folder.exists() and not (overwrite or resume):
+        replace = "add --overwrite" if option.startswith("--") else "pass overwrite=True"
         raise InputError(
-            f"{option} {folder}: already exists; choose another folder or add --overwrite "
-            "to replace it"
+            f"{option} {folder}: already exists; choose another folder or {replace} to replace it"
         )
     return folder
 
@@ -66,7 +67,7 @@ def move_into_place(staging: Path, folder: Path, *, overwrite: bool = False) -> 
         os.rename(staging, folder)
         return
     if not overwrite:
-        raise InputError(f"{folder}: already exists; choose another folder or add --overwrite")
+        raise InputError(f"{folder}: appeared while it was being written; it is left as it was")
     aside = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=_parent(folder)))
     old = aside / folder.name
     os.rename(folder, old)
