@@ -209,7 +209,9 @@ def test_acquire_refuses_a_profile_without_a_point_source_before_moving(tmp_path
     assert "taken: already exists" in capsys.readouterr().err
 
 
-def test_report_figures_explain_the_fit_with_uncertainties_and_gap_axes(run_dir, tmp_path):
+def test_report_figures_explain_the_fit_with_uncertainties_and_gap_axes(
+    run_dir, tmp_path, keep_figure
+):
     """The figures as a reader sees them: D0 and g explained with value ± σ, the gap on the x
     axis, labelled residual axes, and the worst frames' frame and model beside their residual
     (checked against a template rendered here at the calibrated scale and drift)."""
@@ -259,7 +261,7 @@ def test_report_figures_explain_the_fit_with_uncertainties_and_gap_axes(run_dir,
         plt.close(fig)
     written = report.write_report(cal, tmp_path / "report", images)
     for name in ("scale.png", "drift.png", *(f"residual_{k}.png" for k in images)):
-        assert plt.imread(tmp_path / "report" / name).std() > 0  # drawn, not blank
+        keep_figure(tmp_path / "report" / name, f"calibration-{name}")  # drawn, not blank
     summary = json.loads((tmp_path / "report" / "summary.json").read_text())
     assert summary["models"]["scale"]["gap_per_stage_sigma"] == model.gap_per_stage_sigma
     assert {p.name for p in written} >= {f"residual_{k}.png" for k in images}
@@ -318,20 +320,25 @@ def test_report_folder_is_checked_before_the_work(run_dir, tmp_path, capsys, mon
     existing = tmp_path / "report"
     existing.mkdir()
     (existing / "stale.png").write_bytes(b"old")
+    (tmp_path / "a-file").write_text("notes\n")
     with monkeypatch.context() as patch:
         patch.setattr(workflow, "calibrate", no_fit)
         for report, fragment in (
-            (tmp_path / "missing" / "report", "does not exist"),
-            (existing, "already exists; choose another or add --overwrite"),
+            (tmp_path / "missing" / "report", f"the folder {tmp_path / 'missing'} does not exist"),
+            (tmp_path / "a-file", "expected a folder, got a file"),
+            (existing, "already exists; choose another folder or add --overwrite"),
         ):
             out = tmp_path / "cal.json"
             code = cli.main(["calibrate", str(run_dir), "--out", str(out), "--report", str(report)])
             lines = capsys.readouterr().err.strip().splitlines()
             assert code == 2 and len(lines) == 1 and fragment in lines[0], lines
+            assert lines[0].startswith(f"zcam: --report {report}: "), lines
             assert not out.exists()
     assert not (tmp_path / "missing").exists()
+    assert (tmp_path / "a-file").read_text() == "notes\n"
     argv = ["-q", "calibrate", str(run_dir), "--out", str(tmp_path / "cal.json")]
     assert cli.main([*argv, "--report", str(existing), "--overwrite"]) == 0
     written = {p.name for p in existing.iterdir()}
     assert "stale.png" not in written and {"scale.png", "drift.png", "summary.json"} <= written
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    assert (tmp_path / "a-file").is_file()

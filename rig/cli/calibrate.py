@@ -28,12 +28,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import logging
 from pathlib import Path
 
 from zcam.config.errors import InputError
 from zcam.rig.cli.acquire import report_stopped, resume_hint, show_progress
 from zcam.rig.errors import AcquisitionStopped
+
+log = logging.getLogger(__name__)
 
 
 def check_out(out: Path) -> None:
@@ -45,7 +47,7 @@ def check_out(out: Path) -> None:
             f"--out {out}: already exists (reconstructions may refer to it); choose another name"
         )
     if not out.parent.is_dir():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+        raise InputError(f"--out {out}: the folder {out.parent} does not exist")
 
 
 def check_options(args: argparse.Namespace) -> None:
@@ -98,7 +100,7 @@ def _acquired_run(args: argparse.Namespace, out: Path) -> Path | int:
     except AcquisitionStopped as error:
         hint = f"{resume_hint(args.acquire, run_dir)}, then zcam calibrate {run_dir} --out …"
         return report_stopped(error, hint)
-    print(f"{run_dir}: acquired", file=sys.stderr)
+    log.info("%s: acquired", run_dir)
     return run_dir
 
 
@@ -114,7 +116,7 @@ def _command(args: argparse.Namespace) -> int:
     check_out(out)
     check_options(args)
     if args.report:
-        check_report_folder(args.report, args.overwrite)
+        check_report_folder(args.report, args.overwrite, option="--report")
     run_dir: Path | int = _acquired_run(args, out) if args.acquire else Path(args.run)
     if isinstance(run_dir, int):
         return run_dir
@@ -143,7 +145,7 @@ def _command(args: argparse.Namespace) -> int:
     else:
         for key, value in figures.items():
             print(f"{key}: {value}")
-    print(f"{out}: written", file=sys.stderr)
+    log.info("%s: written", out)
     return 0
 
 
@@ -164,7 +166,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--second", help="a second run, the source at another depth")
     parser.add_argument("--second-depth-mm", type=float, help="source depth of --second (mm)")
-    parser.add_argument("--report", help="folder for the report plots (must not exist)")
+    parser.add_argument(
+        "--report", help="folder for the report plots (must not exist, unless --overwrite)"
+    )
     parser.add_argument(
         "--overwrite",
         action="store_true",
