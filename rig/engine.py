@@ -17,7 +17,8 @@ that fit the stored dtype, no NaN). A stage timeout or rejected command, a camer
 frame (the camera's frame counter did not advance, or the frame equals the previous one taken
 elsewhere) or an invalid frame fails the attempt; the event is tried again up to `retries` times
 and every failed attempt is journalled with the frame. A stage alarm or disconnect, an exhausted
-retry count, a storage error or Ctrl-C ends the run: every finished frame is kept and the run is
+retry count, a storage error, Ctrl-C or a stop sent from another command (`StageStopped`:
+the stage is already stopped) ends the run: every finished frame is kept and the run is
 marked interrupted, so it can be resumed. A storage error in the writer's thread ends the run at
 the next hand-over or event boundary. Errors are labelled by the device they came from: an
 OSError raised by a camera call is a `CameraError`, by a stage call a `StageError`; only the run
@@ -60,6 +61,7 @@ from zcam.rig.errors import (
     RigError,
     StageError,
     StageRejected,
+    StageStopped,
     StageTimeout,
     StorageError,
 )
@@ -250,7 +252,7 @@ class Engine:
                 self._acquire(event)
             if self._frames is not None:
                 self._frames.flush()
-        except KeyboardInterrupt as exc:
+        except (KeyboardInterrupt, StageStopped) as exc:
             reason, error = FinishReason.INTERRUPTED, exc
         except StorageError as exc:
             reason, error = FinishReason.STORAGE_ERROR, exc
@@ -406,7 +408,7 @@ class Engine:
         self._update(state=RunState.FINISHING, reason=reason)
         if error is not None:
             message = str(error) or error.__class__.__name__
-            if reason is FinishReason.INTERRUPTED:
+            if isinstance(error, KeyboardInterrupt):
                 message = "interrupted (SIGINT)"
         else:
             message = reason.value
@@ -414,7 +416,7 @@ class Engine:
             reason, "interrupted"
         )
         steps: list[tuple[str, Callable[[], None]]] = []
-        if reason is not FinishReason.COMPLETED:
+        if reason is not FinishReason.COMPLETED and not isinstance(error, StageStopped):
             steps.append(("stop stage", self.stage.stop))
         steps += [
             ("wait for the frame writer", self._close_frames),

@@ -1,7 +1,8 @@
 """Typed errors of the rig (DESIGN.md §6), one small hierarchy.
 
     RigError
-    ├── StageError: StageTimeout, StageRejected, StageAlarm, StageLimit, StageDisconnected
+    ├── StageError: StageTimeout, StageRejected, StageAlarm, StageLimit, StageDisconnected,
+    │               StageNotHomed, StageStopped, PortBusy, ServiceLost
     ├── CameraError: CameraTimeout, InvalidFrame
     ├── StorageError: a run folder could not be written (a full disk, a read-only folder)
     └── AcquisitionStopped: a run that ended early (its frames are kept)
@@ -9,8 +10,8 @@
 `InputError` (zcam.config.errors) is the user's mistake in a profile, argument or file;
 `DamagedRun` is one: a run whose frames fail verification (a missing chunk, a checksum
 mismatch, a frame never taken). The `ExitCode` of a failure follows from its type
-(`exit_code`): InputError 2, RigError 1, an interrupt 130, and anything else is an internal
-error, 1. `zcam inspect` exits 3 (`ExitCode.PROBLEMS`) when the run it summarises has problems.
+(`exit_code`): InputError 2, RigError 1, an interrupt 130 (a `StageStopped`, a stop sent from
+another command, ends an action as Ctrl-C does: 130), and anything else is an internal error, 1. `zcam inspect` exits 3 (`ExitCode.PROBLEMS`) when the run it summarises has problems.
 
 Each error names the device, the command and the reply (empty when there was none), and its
 message is one line suitable for the command line.
@@ -59,6 +60,36 @@ class StageLimit(StageError):
 
 class StageDisconnected(StageError):
     """The port closed, or the controller reset and lost its position."""
+
+
+class StageNotHomed(StageError):
+    """The stage lost its position (a reset, an alarm) and must be homed before it moves;
+    refused before any byte that moves it is sent."""
+
+
+class StageStopped(StageError):
+    """The action in progress was ended by a stop sent from another command
+    (`zcam stage PROFILE stop` through the port's owner); the stage stopped decelerating."""
+
+
+class PortBusy(StageError):
+    """Another process owns the stage's port (`device` is the port, `detail` names the holder)."""
+
+    def __init__(self, port: str, holder: str, stop_hint: str = "zcam stage PROFILE stop") -> None:
+        self.holder = holder
+        super().__init__(port, "open", detail=f"held by {holder}; {stop_hint} stops it from here")
+        self.args = (f"stage.port {port}: {self.detail}",)
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+    def with_profile(self, profile_arg: str) -> PortBusy:
+        """The same refusal with the stop command spelled for `profile_arg`."""
+        return PortBusy(self.device, self.holder, f"zcam stage {profile_arg} stop")
+
+
+class ServiceLost(StageError):
+    """The port-owning service (`zcam stage PROFILE serve`) went away mid-request."""
 
 
 class CameraError(RigError):
@@ -120,6 +151,8 @@ def exit_code(error: BaseException) -> ExitCode:
     if isinstance(error, KeyboardInterrupt):
         return ExitCode.INTERRUPTED
     if isinstance(error, AcquisitionStopped) and error.interrupted:
+        return ExitCode.INTERRUPTED
+    if isinstance(error, StageStopped):
         return ExitCode.INTERRUPTED
     if isinstance(error, InputError):
         return ExitCode.INPUT

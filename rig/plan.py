@@ -48,6 +48,7 @@ from zcam.config.optics import GeometrySettings
 from zcam.config.plan import PlanSettings
 from zcam.config.profile import Profile
 from zcam.recon.grids import inverse_gaps_mm
+from zcam.rig.devices.stage import check_sim_camera
 from zcam.rig.devices.timing import move_duration_s
 
 EventKind = Literal["dark", "frame"]
@@ -209,12 +210,8 @@ def check_duration(events: Sequence[Event], move_time_s: MoveTime) -> None:
 
 
 def check_devices(profile: Profile) -> None:
-    """Refuse the simulated camera with a real stage (it renders at the emulator's position)."""
-    if profile.camera.kind == "sim" and not profile.stage.is_sim:
-        raise InputError(
-            f"camera.kind: 'sim' renders at the emulated stage's position and needs "
-            f"stage.port = 'sim', got {profile.stage.port!r}"
-        )
+    """Refuse the simulated camera with a real stage (it renders at an emulator's position)."""
+    check_sim_camera(profile.camera.kind, profile.stage.port)
 
 
 def moves_mm(events: Sequence[Event], start_mm: float | None = None) -> list[float]:

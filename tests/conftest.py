@@ -88,6 +88,19 @@ def _private_kernel_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[
         os.environ["ZCAM_CACHE_DIR"] = previous
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _private_runtime_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Keep the port lock files and control sockets of the test run (rig.devices.ownership)
+    out of the user's runtime folder, so a bench `serve` never meets a test."""
+    previous = os.environ.get("ZCAM_RUNTIME_DIR")
+    os.environ["ZCAM_RUNTIME_DIR"] = str(tmp_path_factory.mktemp("rt"))
+    yield
+    if previous is None:
+        os.environ.pop("ZCAM_RUNTIME_DIR", None)
+    else:
+        os.environ["ZCAM_RUNTIME_DIR"] = previous
+
+
 @pytest.fixture(autouse=True)
 def _true_gap_never_reaches_the_mask(
     tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch

@@ -499,7 +499,7 @@ def test_a_rig_that_cannot_home_is_told_about_unlock_and_can_move_after_it(
     rig = Rig(tmp_path, speed_mm_s=10.0, time_scale=0.05)
     try:
         code, _, err = _run(capsys, "stage", rig.profile, "move", "14.0")
-        assert code == 2
+        assert code == 1  # StageNotHomed: the same exit as zcam acquire's (test_bringup.py)
         assert "add --home" in err and f"zcam stage {rig.profile} unlock" in err
         assert rig.emulator.state() == "Alarm"
         code, report, err = _run(capsys, "stage", rig.profile, "unlock", "--json")

@@ -25,7 +25,7 @@ from typing import Any, NoReturn
 
 from zcam.config.errors import InputError
 from zcam.config.files import software_version
-from zcam.rig.errors import AcquisitionStopped, ExitCode, RigError, exit_code
+from zcam.rig.errors import AcquisitionStopped, ExitCode, PortBusy, RigError, exit_code
 
 COMMANDS = (
     "demo",
@@ -91,7 +91,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 def _failure_line(error: BaseException) -> str:
     if isinstance(error, KeyboardInterrupt):
         return "interrupted"
-    if isinstance(error, (InputError, OSError, AcquisitionStopped)):
+    if isinstance(error, (InputError, OSError, AcquisitionStopped, PortBusy)):
         return str(error)
     if isinstance(error, RigError):
         return f"{error.__class__.__name__}: {error}"

@@ -2,8 +2,11 @@
 
 The plan is checked against the soft limits, and RUN is checked, before any device is opened.
 RUN must not exist unless `--resume` is given; a resumed run needs the profile it was started
-with. A run that stops early keeps every finished frame and exits 1 (130 on Ctrl-C) with one
-line saying how to resume it.
+with. A run that stops early keeps every finished frame and exits 1 (130 on Ctrl-C, or on a
+`zcam stage PROFILE stop` from another terminal) with one line saying how to resume it. An
+unhomed bench stage is refused before the run folder is made (exit 1, naming `--home`); so is a
+port that another command holds (naming it). While `zcam stage PROFILE serve` runs, the
+acquisition works through it.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from zcam.rig.errors import AcquisitionStopped, ExitCode, exit_code
+from zcam.rig.errors import AcquisitionStopped, ExitCode, StageError, exit_code
 
 
 def resume_hint(profile_arg: str, out: Path | str) -> str:
@@ -32,6 +35,7 @@ def report_stopped(error: AcquisitionStopped, hint: str) -> int:
 
 
 def _command(args: argparse.Namespace) -> int:
+    from zcam.rig.cli.stage import spelled_for
     from zcam.rig.workflows.acquire import acquire
 
     try:
@@ -40,6 +44,11 @@ def _command(args: argparse.Namespace) -> int:
         )
     except AcquisitionStopped as error:
         return report_stopped(error, resume_hint(args.profile, args.out))
+    except StageError as error:
+        spelled = spelled_for(args.profile, error)
+        if spelled is error:
+            raise
+        raise spelled from None
     print(f"{args.out}: completed, {len(run.indices)} frames", file=sys.stderr)
     return ExitCode.OK
 

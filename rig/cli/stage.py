@@ -1,26 +1,39 @@
-"""`zcam stage PROFILE status|home|move MM|stop|unlock|resume`: bench bring-up of the stage.
+"""`zcam stage PROFILE status|home|move MM|stop|unlock|resume|serve|release`: stage bring-up.
 
-Each command connects to the stage (`port = "sim"` starts the emulator), does one thing and
-releases the port. Connecting first asks the controller what state it is in (it may have been
-left moving, in a feed hold or in an alarm by an earlier session) and says so in one line;
-`stop` works from every state, `resume` ends a feed hold (`~`) and `unlock` clears a GRBL alarm
-lock without homing (`$X`: the position is then unverified). `move` takes a stage reading in mm,
-or a gap with `--gap` (mapped through the profile's geometry), after homing with `--home` (an
-emulated stage, which powers up unhomed on every connection, is homed without asking); it gets
+A serial port has one owner at a time (DESIGN.md §6). Without a service, each command opens the
+port, does one thing and releases it; a controller that resets when its port opens (an
+Arduino's GRBL) then loses its homing between commands. `serve` opens the port once and holds
+it, printing one line per request, until Ctrl-C (exit 130) or `release` (exit 0); while it runs,
+every other `zcam stage PROFILE …` and `zcam acquire PROFILE …` works through it, so homing done
+through it survives. A port held by another command (a `move`, an `acquire`) refuses a second
+one with one line naming the holder (exit 1); `stop` works through whatever owns the port: the
+owner stops the stage decelerating, keeping the position, and its action ends as a Ctrl-C stop
+would (a `move` exits 130, an `acquire` stops resumable).
+
+Connecting first asks the controller what state it is in (it may have been left moving, in a
+feed hold or in an alarm by an earlier session) and says so in one line; `stop` works from every
+state, `resume` ends a feed hold (`~`) and `unlock` clears a GRBL alarm lock without homing
+(`$X`: the position is then unverified). `move` takes a stage reading in mm, or a gap with
+`--gap` (mapped through the profile's geometry), after homing with `--home` (an emulated stage,
+`port = "sim"`, which powers up unhomed on every connection, is homed without asking); it gets
 the same soft-limit check as a plan, before the port is even opened, so a refused move sends
-nothing and exits 2. Ctrl-C during a move holds and stops the stage, then exits 130. Results go
-to stdout (`--json` for machines); device failures exit 1 with one line on stderr.
+nothing and exits 2. An unhomed stage refuses `move` (and `zcam acquire`) with exit 1, naming
+`--home`. Ctrl-C during a move holds and stops the stage, then exits 130. Results go to stdout
+(`--json` for machines); device failures exit 1 with one line on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import signal
+import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from zcam.config.errors import InputError
+from zcam.rig.errors import ExitCode, PortBusy, StageError
 
 if TYPE_CHECKING:
     from zcam.config.profile import Profile
@@ -132,11 +145,9 @@ def _move(args: argparse.Namespace) -> int:
         if args.home or (needs_homing and profile.stage.is_sim):
             stage.home()  # an emulated controller powers up unhomed on every connection
         elif needs_homing:
-            raise InputError(
-                f"{stage.name}: the stage must be homed before it moves; add --home, or run "
-                f"zcam stage {args.profile} home (or zcam stage {args.profile} unlock if it "
-                "cannot home: its position is then unverified)"
-            )
+            from zcam.rig.devices.stage import not_homed
+
+            raise not_homed(stage.name)
         readback_mm = _stopping_on_interrupt(
             stage, lambda: stage.move_to(position_mm, profile.plan.settle_s)
         )
@@ -146,10 +157,90 @@ def _move(args: argparse.Namespace) -> int:
 
 def _stop(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
-    with open_stage(profile) as stage:
-        stage.stop()
-        _print(_report(profile, stage, _position(stage)), args.json)
+    from zcam.rig.devices.ownership import holder, is_owned_port
+
+    port = profile.stage.port
+    owner = holder(port) if is_owned_port(port) else None
+    if owner is None:
+        with open_stage(profile) as stage:
+            stage.stop()
+            _print(_report(profile, stage, _position(stage)), args.json)
+        return 0
+    from zcam.rig.devices.service import request_stop
+
+    reply = request_stop(port, owner)
+    state = reply.get("state", {})
+    report: dict[str, Any] = {"stage": port, "stopped_through": owner.describe()}
+    if found := state.get("found_state"):
+        report["state"] = found
+    position_mm = reply.get("result", {}).get("position_mm")
+    if position_mm is not None:
+        report["position_mm"] = float(position_mm)
+        report["gap_mm"] = profile.geometry.gap_mm(float(position_mm))
+    _print(report, args.json)
     return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    profile = load_profile(args.profile)
+    settings = profile.stage
+    from zcam.rig.devices.ownership import is_owned_port
+
+    if not is_owned_port(settings.port):
+        raise InputError(
+            f"stage.port: serve owns a serial device (/dev/ttyUSB0, a pty of zcam sim serve), "
+            f"got {settings.port!r}"
+        )
+    from zcam.rig.devices.factory import stage_driver
+    from zcam.rig.devices.service import OwnedStage
+
+    def say(line: str) -> None:
+        print(f"{time.strftime('%H:%M:%S')} {line}", flush=True)
+
+    stage = OwnedStage(stage_driver(settings), service=True, on_request=say)
+    previous = signal.signal(signal.SIGTERM, lambda *_: stage.released.set())
+    code = ExitCode.OK
+    try:
+        stage.connect()
+        homing = "; not homed" if stage.needs_homing else ""
+        say(
+            f"serving {settings.port} ({stage.firmware or settings.kind}; "
+            f"{stage.found_state or 'state unknown'}{homing}) on {stage.lock.socket}; Ctrl-C or "
+            f"zcam stage {args.profile} release to stop"
+        )
+        while not stage.released.wait(0.2):
+            pass
+    except KeyboardInterrupt:
+        code = ExitCode.INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        stage.close()
+    say(f"released {settings.port}")
+    return code
+
+
+def _release(args: argparse.Namespace) -> int:
+    profile = load_profile(args.profile)
+    from zcam.rig.devices.ownership import holder
+    from zcam.rig.devices.service import request_release
+
+    port = profile.stage.port
+    owner = holder(port) if port != "sim" else None
+    if owner is None:
+        print(f"{port}: not held")
+        return 0
+    if not owner.service:
+        raise PortBusy(port, owner.describe())
+    request_release(port, owner)
+    deadline = time.monotonic() + RELEASE_WAIT_S
+    while holder(port) is not None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    print(f"{port}: released by {owner.describe()}")
+    return 0
+
+
+RELEASE_WAIT_S = 30.0
+"""How long `release` waits for the service to give the port back."""
 
 
 def _grbl_only(profile: Profile, stage: Any, command: str) -> Any:
@@ -185,15 +276,39 @@ COMMANDS = (
     ("stop", _stop, "stop motion with deceleration, keeping the position (from any state)"),
     ("unlock", _unlock, "clear a GRBL alarm lock without homing ($X; position unverified)"),
     ("resume", _resume, "end a GRBL feed hold (~), resuming any interrupted move"),
+    ("serve", _serve, "hold the port until Ctrl-C or release; other commands work through it"),
+    ("release", _release, "end a running serve, giving the port back"),
 )
+
+
+def spelled_for(profile_arg: str, error: Exception) -> Exception:
+    """`error` with the commands it suggests (`zcam stage PROFILE …`) spelled for the profile
+    argument the user gave."""
+    if isinstance(error, PortBusy):
+        return error.with_profile(profile_arg)
+    if isinstance(error, StageError) and "zcam stage PROFILE" in error.detail:
+        detail = error.detail.replace("zcam stage PROFILE", f"zcam stage {profile_arg}")
+        return type(error)(error.device, error.command, error.reply, detail)
+    return error
+
+
+def _spelled(func: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    try:
+        return func(args)
+    except StageError as exc:
+        spelled = spelled_for(args.profile, exc)
+        if spelled is exc:
+            raise
+        raise spelled from None
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `zcam stage`."""
     parser = subparsers.add_parser(
         "stage",
-        help="bring up the stage: status, home, move, stop, unlock, resume",
-        description="Talk to the profile's stage directly (port = 'sim' starts the emulator).",
+        help="bring up the stage: status, home, move, stop, unlock, resume, serve, release",
+        description="Talk to the profile's stage (port = 'sim' starts the emulator), or through "
+        "the command that owns its port (serve holds it for the others).",
     )
     parser.add_argument("profile", help="bundled profile name or path to a .toml file")
     commands = parser.add_subparsers(
@@ -210,4 +325,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             )
             command.add_argument("--home", action="store_true", help="home before moving")
         command.add_argument("--json", action="store_true", help="print JSON")
-        command.set_defaults(func=func)
+        command.set_defaults(func=functools.partial(_spelled, func))

@@ -16,13 +16,23 @@ its rates, accelerations and steps per mm from the profile, its mechanics (steps
 backlash) from the sim truth and its faults from the profile's `[sim.stage_faults]` (unless
 the caller passes its own); `sim` is imported only inside these functions.
 
+A serial device (not `"sim"`, not a pyserial URL) is owned by this process while it is open
+(rig.devices.ownership, rig.devices.service): `open_stage` returns an `OwnedStage`, which takes
+the port's lock on connect (PortBusy naming the holder when another process has it) and serves
+a control socket through which `zcam stage PROFILE stop` reaches it. When the port is owned by
+the port-owning service (`zcam stage PROFILE serve`), it returns a `ServiceStage` instead, a
+Stage that sends each request to the service.
+
 `open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open
 (`CAMERA_BACKENDS` maps each camera `kind` to the module and class of its driver, imported when
 the camera is opened, so that a stage command never loads OpenCV or numpy).
 
 `open_devices(profile, home)` is both together, connected and open, as the acquisition engine
 needs them: the simulated rig (`zcam.rig.devices.simulated`) when the profile says so, else the
-bench devices.
+bench devices. A bench stage that needs homing is refused (`StageNotHomed`, naming `--home`)
+before the camera opens, unless `home` is set. The virtual camera with an emulator served on a
+pty by `zcam sim serve` (another process) renders at the stage's read-back (that emulator has
+ideal mechanics), so a bench profile can be tried end to end on it.
 """
 
 from __future__ import annotations
@@ -41,7 +51,9 @@ from zcam.config.errors import InputError
 from zcam.config.profile import Profile
 from zcam.config.stage import GrblStage, StageSettings, ZaberStage
 from zcam.rig.devices.grbl import GrblStageDriver
-from zcam.rig.devices.stage import Stage
+from zcam.rig.devices.ownership import is_owned_port
+from zcam.rig.devices.service import OwnedStage, ServiceStage, service_stage
+from zcam.rig.devices.stage import Stage, check_sim_camera, not_homed
 from zcam.rig.devices.zaber import ZaberStageDriver
 
 if TYPE_CHECKING:
@@ -78,7 +90,9 @@ def open_stage(
     """
     settings = source.stage if isinstance(source, Profile) else source
     if not settings.is_sim:
-        return stage_driver(settings)
+        if not is_owned_port(settings.port):
+            return stage_driver(settings)
+        return service_stage(settings) or OwnedStage(stage_driver(settings))
     sim = source.sim if isinstance(source, Profile) else None
     if time_scale is None:
         time_scale = sim.time_scale if sim is not None else 1.0
@@ -246,8 +260,9 @@ class EmulatedStage:
                 record_true_gap(self.name, self.emulator.carriage_span_mm(), gap_mm)
 
 
-OpenedStage = StageDriver | EmulatedStage
-"""What `open_stage` returns: a driver, or a driver with its emulator; a context manager."""
+OpenedStage = StageDriver | EmulatedStage | OwnedStage | ServiceStage
+"""What `open_stage` returns: a driver (a URL port), an owned port's driver, a port-owning
+service's client, or a driver with its emulator; a context manager."""
 
 
 CAMERA_BACKENDS: dict[str, tuple[str, str]] = {
@@ -290,26 +305,33 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
     so the simulated stage is homed whenever its driver says it needs to be; a bench stage is
     homed only when asked.
     """
-    if profile.camera.kind == "sim" and not profile.stage.is_sim:
-        raise InputError(
-            f"camera.kind: 'sim' renders at the emulated stage's position and needs "
-            f"stage.port = 'sim', got {profile.stage.port!r}"
-        )
-    if profile.stage.is_sim or profile.camera.kind == "sim":
+    check_sim_camera(profile.camera.kind, profile.stage.port)
+    if profile.stage.is_sim:
         from zcam.rig.devices.simulated import open_sim_rig
 
         with open_sim_rig(profile) as rig:
             rig.start(home)
             yield Devices(rig.stage, rig.camera, rig.write_truth)
         return
-    stage, camera = open_stage(profile), open_camera(profile)
+    stage = open_stage(profile)
+    camera: Camera | None = None
+    write_truth: Callable[[Path], object] | None = None
     try:
         stage.connect()
         if home:
             stage.home()
+        elif stage.needs_homing:
+            raise not_homed(stage.name)
+        if profile.camera.kind == "sim":
+            from zcam.rig.devices.simulated import camera_at_reading
+
+            camera, write_truth = camera_at_reading(profile, stage.position)
+        else:
+            camera = open_camera(profile)
         camera.open()
-        yield Devices(stage, camera)
+        yield Devices(stage, camera, write_truth)
     finally:
-        with contextlib.suppress(Exception):
-            camera.close()
+        if camera is not None:
+            with contextlib.suppress(Exception):
+                camera.close()
         stage.close()

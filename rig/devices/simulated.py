@@ -18,6 +18,8 @@ test suite sets it for every test and fails any test whose true gap went ≤ 0.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import functools
 import json
 import os
 import warnings
@@ -142,14 +144,33 @@ class SimRig:
 
     def write_truth(self, run_dir: Path) -> Path:
         """Write truth.json into a run folder (kept if one is there: the truth is seeded)."""
-        path = Path(run_dir) / "truth.json"
-        return path if path.exists() else self.truth.to_json(path)
+        return write_truth(self.truth, run_dir)
 
 
 def profile_truth(profile: Profile) -> Truth:
     """The imperfections of the profile's simulated rig, drawn from its seed."""
     sim = profile.sim or SimSettings()
     return truth_from_settings(sim.truth, profile.geometry, profile.plan, sim.seed)
+
+
+def write_truth(truth: Truth, run_dir: Path) -> Path:
+    """Write truth.json into a run folder (kept if one is there: the truth is seeded)."""
+    path = Path(run_dir) / "truth.json"
+    return path if path.exists() else truth.to_json(path)
+
+
+def camera_at_reading(
+    profile: Profile, reading_mm: Callable[[], float]
+) -> tuple[SimulatedCamera, Callable[[Path], object]]:
+    """The virtual camera for an emulator in another process (`zcam sim serve`), rendering at
+    the stage's read-back `reading_mm()`: that emulator has ideal mechanics (no steps error, no
+    backlash), so its carriage is the reading; the truth's other imperfections (gap, drift)
+    apply. Also the function that writes that truth into a run folder."""
+    truth = dataclasses.replace(profile_truth(profile), steps_error_rel=0.0, backlash_mm=0.0)
+    from zcam.sim.camera import VirtualCamera
+
+    camera = SimulatedCamera(VirtualCamera(profile, reading_mm, truth))
+    return camera, functools.partial(write_truth, truth)
 
 
 @contextlib.contextmanager

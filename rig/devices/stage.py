@@ -14,9 +14,12 @@ through its geometry, config.stage.check_homing_geometry).
 
 from __future__ import annotations
 
+import os
+import re
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
-from zcam.rig.errors import StageLimit
+from zcam.config.errors import InputError
+from zcam.rig.errors import StageLimit, StageNotHomed
 
 if TYPE_CHECKING:
     from zcam.config.stage import StageSettings
@@ -63,6 +66,36 @@ def check_homing_move(
             command,
             detail=f"homing toward {way} readings ends at {home_mm} mm (switch at {switch_mm} mm), "
             f"not beyond the soft limits [{low}, {high}] mm on that side",
+        )
+
+
+def not_homed(device: str) -> StageNotHomed:
+    """The refusal of a move or an acquisition on a stage that must be homed first, naming
+    the command-line flag (the same from `zcam stage … move` and `zcam acquire`)."""
+    return StageNotHomed(
+        device,
+        "move",
+        detail="the stage is not homed (its controller reset or is in alarm, so its position "
+        "is unknown); add --home to home it first, or run zcam stage PROFILE home (zcam stage "
+        "PROFILE unlock if it cannot home: its position is then unverified)",
+    )
+
+
+_PTY = re.compile(r"^/dev/(pts/\d+|ttys\d+)$")
+
+
+def is_pty(port: str) -> bool:
+    """Whether a port is a pseudo-terminal (an emulator's, `zcam sim serve`), links resolved."""
+    return bool(_PTY.match(os.path.realpath(port)))
+
+
+def check_sim_camera(camera_kind: str, port: str) -> None:
+    """Refuse the virtual camera with a real stage: it renders at an emulator's position, so it
+    needs `port = "sim"` or the pty of an emulator served by `zcam sim serve`."""
+    if camera_kind == "sim" and port != "sim" and not is_pty(port):
+        raise InputError(
+            f"camera.kind: 'sim' renders at an emulated stage's position and needs stage.port "
+            f"= 'sim' or the pty of zcam sim serve, got {port!r}"
         )
 
 

@@ -2,7 +2,8 @@
 
 The transport moves bytes and lines and nothing else: it opens the port (a device path, or any
 pyserial URL such as `loop://`), writes raw bytes or a line, reads one line against a deadline
-and flushes stale input. Lines are ASCII; the end-of-line (`\\r`, `\\n` or both) is stripped.
+and flushes stale input. A device path is opened with pyserial's `exclusive=True`, so a second
+program cannot open it meanwhile (rig.devices.ownership names the holder first). Lines are ASCII; the end-of-line (`\\r`, `\\n` or both) is stripped.
 Protocol logic (GRBL, Zaber) sits above it and never touches pyserial, which is what lets the
 same driver talk to an emulator's pty or to a USB adapter.
 
@@ -59,9 +60,13 @@ class SerialTransport:
         return self._serial is not None and self._serial.is_open
 
     def open(self) -> None:
-        """Open the port (8N1, no flow control)."""
+        """Open the port (8N1, no flow control); a device path exclusively (TIOCEXCL and
+        flock: another program cannot open it while this one has it)."""
+        exclusive = {} if "://" in self.port else {"exclusive": True}
         try:
-            self._serial = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.0)
+            self._serial = serial.serial_for_url(
+                self.port, baudrate=self.baudrate, timeout=0.0, **exclusive
+            )
         except (*PORT_ERRORS, ValueError) as exc:
             raise TransportClosed(f"{self.port}: cannot open ({exc})") from exc
         self._buffer.clear()
