@@ -1,16 +1,21 @@
-"""How fast `zcam stage PROFILE stop` stops a GRBL stage left moving by a process that died.
+"""How fast `zcam stage PROFILE stop`, run as a separate process, stops a moving GRBL stage.
 
-A GRBL emulator without auto-reset (a board whose port opening does not reset it) is homed, a
-`zcam stage PROFILE move` subprocess starts a long move at 1 mm/s and is killed (SIGKILL); the
-stage keeps moving. A second process runs `zcam stage PROFILE stop`. Printed: the time from
-launching `stop` until its feed hold `!` reaches the controller, the time and distance from `!`
-to rest, against the deceleration v/a and v²/2a, and whether any alarm was raised.
+A GRBL emulator without auto-reset (a board whose port opening does not reset it) is homed and a
+`zcam stage PROFILE move` subprocess starts a long move at 1 mm/s. Three cases:
+- orphan: the mover is killed (SIGKILL), the stage keeps moving, and `stop` opens the port itself;
+- owner: the mover still owns the port, and `stop` goes through its control socket;
+- serve: `zcam stage PROFILE serve` owns the port, the move goes through it, and so does `stop`.
+Printed for each: the time from launching `stop` until its feed hold `!` reaches the
+controller, the time and distance from `!` to rest, against the deceleration v/a and v²/2a,
+whether any alarm was raised, and the mover's exit code (130: stopped, as by Ctrl-C).
 
     python benchmarks/stage_stop.py
 """
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -56,8 +61,64 @@ def _zcam(*argv: str) -> subprocess.Popen[str]:
     )
 
 
+def _stop_and_measure(emulator: GrblEmulator, profile: Path, label: str) -> None:
+    start = len(emulator.received)
+    samples: list[tuple[float, float]] = []
+    hold_at: list[float] = []
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            samples.append((time.monotonic(), emulator.position_mm()))
+            if not hold_at and b"!" in emulator.received[start:]:
+                hold_at.append(time.monotonic())
+            time.sleep(0.0005)
+
+    watcher = threading.Thread(target=watch)
+    launched = time.monotonic()
+    watcher.start()
+    stopper = _zcam("stage", str(profile), "stop")
+    stopper.communicate()
+    time.sleep(0.2)
+    done.set()
+    watcher.join()
+    t_hold = hold_at[0]
+    at_hold = next(p for t, p in samples if t >= t_hold)
+    final = samples[-1][1]
+    rest = next(t for t, p in samples if t >= t_hold and p == final)
+    alarm = b"ALARM" in emulator.sent
+    print(f"[{label}]")
+    print(f"  stop process exit code           {stopper.returncode}")
+    print(f"  launch -> '!' at the controller  {t_hold - launched:.3f} s")
+    print(
+        f"  '!' -> at rest                   {rest - t_hold:.4f} s  "
+        f"(v/a = {SPEED_MM_S / ACCEL_MM_S2:.4f} s)"
+    )
+    print(
+        f"  distance after '!'               {abs(final - at_hold):.4f} mm  "
+        f"(v²/2a = {SPEED_MM_S**2 / (2 * ACCEL_MM_S2):.4f} mm)"
+    )
+    print(f"  alarm raised                     {alarm}")
+    print(f"  state after                      {emulator.state()}")
+
+
+def _home(emulator: GrblEmulator) -> None:
+    with serial.Serial(emulator.port, 115200, timeout=10) as port:
+        port.write(b"$H\n")
+        port.read_until(b"ok\r\n")
+
+
+def _moving(emulator: GrblEmulator, profile: Path) -> subprocess.Popen[str]:
+    mover = _zcam("stage", str(profile), "move", "2.0")
+    while emulator.state() != "Run":
+        time.sleep(0.005)
+    time.sleep(0.3)  # at speed
+    return mover
+
+
 def main() -> None:
     folder = Path(tempfile.mkdtemp(prefix="zcam-stop-"))
+    os.environ.setdefault("ZCAM_RUNTIME_DIR", str(folder / "rt"))
     template = folder / "template.toml"
     template.write_text(PROFILE.format(port="/dev/null"), encoding="utf-8")
     settings = load_profile(template).stage
@@ -66,49 +127,28 @@ def main() -> None:
     profile = folder / "rig.toml"
     profile.write_text(PROFILE.format(port=emulator.port), encoding="utf-8")
     try:
-        with serial.Serial(emulator.port, 115200, timeout=10) as port:
-            port.write(b"$H\n")
-            port.read_until(b"ok\r\n")
-        mover = _zcam("stage", str(profile), "move", "2.0")
-        while emulator.state() != "Run":
-            time.sleep(0.005)
+        _home(emulator)
+        mover = _moving(emulator, profile)
         mover.kill()
         mover.communicate()
-        start = len(emulator.received)
-        samples: list[tuple[float, float]] = []
-        done = threading.Event()
+        _stop_and_measure(emulator, profile, "orphan: the mover was killed; stop opens the port")
 
-        def watch() -> None:
-            while not done.is_set():
-                samples.append((time.monotonic(), emulator.position_mm()))
-                if b"!" in emulator.received[start:] and not hold_at:
-                    hold_at.append(time.monotonic())
-                time.sleep(0.0005)
+        _home(emulator)
+        mover = _moving(emulator, profile)
+        _stop_and_measure(emulator, profile, "owner: stop through the moving command's socket")
+        mover.communicate()
+        print(f"  mover exit code                  {mover.returncode}")
 
-        hold_at: list[float] = []
-        watcher = threading.Thread(target=watch)
-        launched = time.monotonic()
-        watcher.start()
-        stopper = _zcam("stage", str(profile), "stop")
-        stopper.communicate()
-        done.set()
-        watcher.join()
-        t_hold = hold_at[0]
-        at_hold = next(p for t, p in samples if t >= t_hold)
-        final = samples[-1][1]
-        rest = next(t for t, p in samples if t >= t_hold and p == final)
-        alarm = b"ALARM" in emulator.sent
-        print(f"stop process exit code           {stopper.returncode}")
-        print(f"launch -> '!' at the controller  {t_hold - launched:.3f} s")
-        print(
-            f"'!' -> at rest                   {rest - t_hold:.4f} s  (v/a = {SPEED_MM_S / ACCEL_MM_S2:.4f} s)"
-        )
-        print(
-            f"distance after '!'               {abs(final - at_hold):.4f} mm  "
-            f"(v²/2a = {SPEED_MM_S**2 / (2 * ACCEL_MM_S2):.4f} mm)"
-        )
-        print(f"alarm raised                     {alarm}")
-        print(f"state after                      {emulator.state()}")
+        _home(emulator)
+        service = _zcam("stage", str(profile), "serve")
+        assert service.stdout is not None
+        service.stdout.readline()
+        mover = _moving(emulator, profile)
+        _stop_and_measure(emulator, profile, "serve: stop through the port-owning service")
+        mover.communicate()
+        print(f"  mover exit code                  {mover.returncode}")
+        service.send_signal(signal.SIGINT)
+        service.communicate()
     finally:
         emulator.stop()
 

@@ -5,7 +5,8 @@ connect and refuse moves until homed; read zero after homing; return from `move_
 the controller is idle at the target; refuse a target outside the soft limits (or NaN) before
 sending a byte; report a lost reply as `StageTimeout`, a garbled one as `StageRejected`, a
 pulled cable as `StageDisconnected` and a stall as `StageAlarm`, each leaving the next command
-usable where the controller allows; and stop a move from another thread, keeping the position.
+usable where the controller allows; stop a move from another thread, keeping the position; and,
+as the port's owner, refuse a second owner and stop through its control socket.
 
 The `stage_bench` fixture is parametrized over both drivers. Each `Bench` holds what the tests
 must know of one protocol: how to build its emulator and driver, how the emulator numbers the
@@ -28,16 +29,20 @@ from typing import Any, NamedTuple
 import pytest
 
 from zcam.config.stage import GrblStage, ZaberStage
+from zcam.rig.devices import ownership
 from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.grbl import GrblStageDriver
+from zcam.rig.devices.service import OwnedStage, request_stop
 from zcam.rig.devices.stage import Stage
 from zcam.rig.devices.zaber import ZaberStageDriver
 from zcam.rig.errors import (
+    PortBusy,
     StageAlarm,
     StageDisconnected,
     StageError,
     StageLimit,
     StageRejected,
+    StageStopped,
     StageTimeout,
 )
 from zcam.sim import grbl as grbl_sim
@@ -340,3 +345,55 @@ def test_stop_from_another_thread_halts_a_move_and_keeps_the_position(
     assert bench.machine_mm(reading_mm) == pytest.approx(stopped_mm, abs=bench.reading_mm)
     resume_mm = round(reading_mm + math.copysign(0.02, 10.0 - reading_mm), 3)
     assert stage.move_to(resume_mm) == pytest.approx(resume_mm, abs=bench.reading_mm)
+
+
+def test_stop_through_the_owners_socket_ends_its_move_and_a_second_owner_is_refused(
+    stage_bench: Bench, open_rig: Callable[..., Rig]
+) -> None:
+    """The port's owner (rig.devices.service.OwnedStage) over a real AF_UNIX socket: a second
+    owner of the port is refused naming the first; a stop sent through the socket (as
+    `zcam stage P stop` sends it from another process) ends the owner's move with StageStopped,
+    the controller at rest on the way, its position kept, and the owner's later moves refused."""
+    bench, emulator, driver = open_rig(time_scale=STOPPABLE, **stage_bench.stoppable)
+    driver.close()
+    owned = OwnedStage(driver)
+    owned.connect()
+    try:
+        with pytest.raises(PortBusy, match=r"held by .* \(pid \d+\) since \d\d:\d\d"):
+            OwnedStage(bench.driver(driver.settings, emulator.port)).connect()
+        owned.home()
+        low, high = bench.settings.soft_limits_mm
+        near_home_mm = min(max(bench.settings.home_reading_mm, low), high)
+        owned.move_to(near_home_mm)
+        start_mm, target_mm = bench.machine_mm(near_home_mm), bench.machine_mm(10.0)
+        errors: list[BaseException] = []
+
+        def move() -> None:
+            try:
+                owned.move_to(10.0)
+            except StageError as exc:
+                errors.append(exc)
+
+        mover = threading.Thread(target=move)
+        mover.start()
+        deadline = time.monotonic() + 5.0
+        while abs(emulator.position_mm() - start_mm) < 0.05:
+            assert time.monotonic() < deadline, "the move never started"
+            threading.Event().wait(0.005)
+        holder = ownership.holder(emulator.port)
+        assert holder is not None and not holder.service
+        reply = request_stop(emulator.port, holder)
+        mover.join(timeout=5.0)
+        assert not mover.is_alive()
+        assert len(errors) == 1 and isinstance(errors[0], StageStopped), errors
+        assert controller_idle(emulator)
+        stopped_mm = emulator.position_mm()
+        assert min(start_mm, target_mm) < stopped_mm < max(start_mm, target_mm)
+        reading_mm = reply["result"]["position_mm"]
+        assert bench.machine_mm(reading_mm) == pytest.approx(stopped_mm, abs=bench.reading_mm)
+        with pytest.raises(StageStopped):
+            owned.move_to(near_home_mm)  # the stop ended this owner's work
+        assert emulator.position_mm() == stopped_mm
+    finally:
+        owned.close()
+    assert ownership.holder(emulator.port) is None

@@ -168,11 +168,11 @@ class OwnedStage:
         self.close()
 
     def connect(self) -> None:
-        """Take the port (PortBusy naming its holder), connect the driver, serve the socket."""
+        """Take the port (PortBusy naming its holder), serve the socket, connect the driver."""
         self.lock.acquire()
         try:
-            self.driver.connect()
             self._serve()
+            self.driver.connect()
         except BaseException:
             self.close()
             raise
@@ -231,7 +231,7 @@ class OwnedStage:
                 raise InputError(f"stage.kind: {kind!r} has no {name}; it is a GRBL command")
 
             return refuse
-        return method  # type: ignore[no-any-return]
+        return method
 
     # stops from other commands
 
