@@ -78,7 +78,7 @@ def _stop_and_measure(emulator: GrblEmulator, profile: Path, label: str) -> None
     launched = time.monotonic()
     watcher.start()
     stopper = _zcam("stage", str(profile), "stop")
-    stopper.communicate()
+    _, stop_err = stopper.communicate()
     time.sleep(0.2)
     done.set()
     watcher.join()
@@ -88,7 +88,7 @@ def _stop_and_measure(emulator: GrblEmulator, profile: Path, label: str) -> None
     rest = next(t for t, p in samples if t >= t_hold and p == final)
     alarm = b"ALARM" in emulator.sent
     print(f"[{label}]")
-    print(f"  stop process exit code           {stopper.returncode}")
+    print(f"  stop process exit code           {stopper.returncode} {stop_err.strip()}")
     print(f"  launch -> '!' at the controller  {t_hold - launched:.3f} s")
     print(
         f"  '!' -> at rest                   {rest - t_hold:.4f} s  "

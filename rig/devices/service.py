@@ -57,6 +57,8 @@ MOTION_OPS = ("move_to", "home", "unlock", "resume")
 SERVICE_OPS = (*MOTION_OPS, "status", "position", "emergency_stop", "release")
 STOP_WAIT_S = 120.0
 """The longest the owner waits for a stop sequence to finish (a GRBL hold is bounded by v/a)."""
+STOP_REPLY_WAIT_S = 5.0
+"""The longest an owner that is closing waits to send the reply of a stop it has done."""
 _ACCEPT_POLL_S = 0.2
 
 
@@ -131,6 +133,8 @@ class OwnedStage:
         self._busy = threading.Lock()
         self._stop_done = threading.Event()
         self._stop_done.set()
+        self._stop_replied = threading.Event()  # a stop's reply is sent before the owner exits
+        self._stop_replied.set()
         self._stopped_by = ""
         self._stopped_at_mm: float | None = None
         self._local = _Session(0)
@@ -183,6 +187,7 @@ class OwnedStage:
         if self._listener is not None and self._busy.locked():
             with contextlib.suppress(StageError):
                 self.remote_stop("the service, shutting down")
+        self._stop_replied.wait(STOP_REPLY_WAIT_S)
         listener, self._listener = self._listener, None
         if listener is not None:
             with contextlib.suppress(OSError):
@@ -315,8 +320,15 @@ class OwnedStage:
                         return
                     if request is None:
                         return
-                    reply = self._reply(session, request)
-                    _send(conn, reply)
+                    stopping = request.get("op") == "stop"
+                    if stopping:
+                        self._stop_replied.clear()
+                    try:
+                        reply = self._reply(session, request)
+                        _send(conn, reply)
+                    finally:
+                        if stopping:
+                            self._stop_replied.set()
                     if request.get("op") == "release" and reply["ok"]:
                         self.released.set()  # after the reply: the service then exits
         except OSError:
