@@ -363,8 +363,10 @@ def test_stop_ends_a_running_acquisition_resumably_through_its_owner(
         _, err = resumed.communicate(timeout=120)
         assert resumed.returncode == 0, err
         inspect = bench.zcam("inspect", str(run), "--json")
-        _out, err = inspect.communicate(timeout=60)
-        assert inspect.returncode == 0, err
+        out, err = inspect.communicate(timeout=60)
+        assert inspect.returncode == 0, err  # every frame there, each matching its sha256
+        summary = json.loads(out)
+        assert summary["status"] == "completed" and summary["problems"] == []
         lines = [json.loads(line) for line in journal.read_text().splitlines()]
         assert sorted(line["index"] for line in lines) == list(range(6))
     finally:

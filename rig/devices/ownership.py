@@ -12,7 +12,8 @@ file left by a killed process is simply taken over. The serial device itself is 
 with pyserial's `exclusive=True` (rig.devices.transport), which stops other software too.
 
 Only serial devices are owned: `port = "sim"` (an emulator inside this process) and pyserial
-URLs (`loop://`) have no lock. Socket paths stay under the 108-byte AF_UNIX limit: the socket is
+URLs (`loop://`) have no lock, and on Windows, where the OS opens a COM port exclusively itself,
+there is no lock file and no service (POSIX only: flock and AF_UNIX). Socket paths stay under the 108-byte AF_UNIX limit: the socket is
 named by a short hash of the device path, and a runtime folder too deep for that falls back to
 `/tmp/zcam-<uid>`.
 """
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime
-import fcntl
 import hashlib
 import json
 import os
@@ -34,6 +34,9 @@ from pathlib import Path
 from typing import Any
 
 from zcam.rig.errors import PortBusy
+
+if sys.platform != "win32":
+    import fcntl
 
 RUNTIME_ENV = "ZCAM_RUNTIME_DIR"
 _LOCK_TRIES = 3
@@ -59,8 +62,9 @@ def _fallback_dir() -> Path:
 
 
 def is_owned_port(port: str) -> bool:
-    """Whether a port is a serial device that takes a lock (not "sim", not a URL)."""
-    return port != "sim" and "://" not in port
+    """Whether a port is a serial device that takes a lock (not "sim", not a URL; not on
+    Windows, which opens a COM port exclusively itself)."""
+    return sys.platform != "win32" and port != "sim" and "://" not in port
 
 
 def port_key(port: str) -> str:

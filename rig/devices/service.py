@@ -139,7 +139,6 @@ class OwnedStage:
         self._stopped_at_mm: float | None = None
         self._local = _Session(0)
         self._listener: socket.socket | None = None
-        self._threads: list[threading.Thread] = []
         self._connections: set[socket.socket] = set()
 
     # the Stage protocol, for this process's own use
@@ -291,9 +290,7 @@ class OwnedStage:
         listener.listen(8)
         listener.settimeout(_ACCEPT_POLL_S)
         self._listener = listener
-        thread = threading.Thread(target=self._accept, name=f"zcam-owner {path}", daemon=True)
-        thread.start()
-        self._threads.append(thread)
+        threading.Thread(target=self._accept, name=f"zcam-owner {path}", daemon=True).start()
 
     def _accept(self) -> None:
         while (listener := self._listener) is not None:

@@ -10,7 +10,9 @@ with, and something left to do: a completed run whose frames all verify is refus
 frames are all there but whose record never said so (its last record write failed) is marked
 completed without opening the devices.
 
-After the devices open, the camera's frames must hold the sensor's bit depth: a camera that
+The run folder is made only once the devices are up, so a start that fails (an unhomed bench
+stage, `StageNotHomed`; a port another command holds, `PortBusy`; no camera) leaves none. After
+the devices open, the camera's frames must hold the sensor's bit depth: a camera that
 delivers 8-bit frames for a 12-bit `sensor.bit_depth` is refused (the depth would be lost). A
 run that ends before its last frame raises `AcquisitionStopped` (its finished frames are kept,
 and `resume=True` continues it).
