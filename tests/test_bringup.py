@@ -31,6 +31,7 @@ from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.service import ServiceStage
 from zcam.rig.errors import StageLimit
 from zcam.sim.grbl import GrblEmulator
+from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e]
 
@@ -372,3 +373,75 @@ def test_stop_ends_a_running_acquisition_resumably_through_its_owner(
     finally:
         bench.close()
     assert os.path.exists(run / "run.json")
+
+
+ZABER = """
+[geometry]
+gap_at_stage_zero_mm = 12.0
+gap_per_stage_mm = -1.0
+
+[stage]
+kind = "zaber"
+port = "{port}"
+soft_limits_mm = [0.5, 9.0]
+home_direction = "negative"
+home_position_mm = 0.0
+microsteps_per_mm = 20997.375
+max_speed_mm_s = 1.0
+accel_mm_s2 = 10.0
+"""
+
+
+def test_a_zaber_stage_is_served_and_stopped_through_the_service(tmp_path: Path) -> None:
+    """The same service over the Zaber driver (a Zaber device keeps its homing across
+    connections anyway): home and move through it, a move stopped from a third process (the
+    device decelerates to rest on the way; the client exits 130), then Ctrl-C ends it (130)."""
+    template = tmp_path / "zaber-template.toml"
+    template.write_text(ZABER.format(port="/dev/null"), encoding="utf-8")
+    settings = load_profile(template).stage
+    emulator = ZaberEmulator(
+        ZaberEmulatorSettings(
+            microstep_mm=1 / 20997.375,
+            max_speed_mm_s=settings.max_speed_mm_s,
+            accel_mm_s2=settings.accel_mm_s2,
+            power_on_carriage_mm=4.0,
+        )
+    )
+    emulator.start()
+    profile = tmp_path / "zaber.toml"
+    profile.write_text(ZABER.format(port=emulator.port), encoding="utf-8")
+
+    def zcam(*argv: str) -> subprocess.Popen[str]:
+        return subprocess.Popen(
+            [sys.executable, "-m", "zcam", "stage", str(profile), *argv],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+    service = zcam("serve")
+    try:
+        assert service.stdout is not None and " serving " in service.stdout.readline()
+        home = zcam("home")
+        assert home.wait(timeout=60) == 0, home.communicate()[1]
+        mover = zcam("move", "8.0")
+        deadline = time.monotonic() + 30
+        while emulator.position_mm() < 0.5 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        at_stop_mm = emulator.position_mm()
+        stopper = zcam("stop", "--json")
+        out, err = stopper.communicate(timeout=30)
+        assert stopper.returncode == 0, err
+        _, err = mover.communicate(timeout=30)
+        assert mover.returncode == 130, err
+        rest_mm = emulator.position_mm()
+        assert at_stop_mm < rest_mm < 8.0  # decelerated to rest on the way, not at the target
+        assert json.loads(out)["position_mm"] == pytest.approx(rest_mm, abs=1e-3)
+        again = zcam("move", "3.0", "--json")  # no --home: the service kept the homing
+        out, err = again.communicate(timeout=60)
+        assert again.returncode == 0, err
+        assert emulator.position_mm() == pytest.approx(3.0, abs=1e-3)
+    finally:
+        service.send_signal(signal.SIGINT)
+        assert service.wait(timeout=30) == 130
+        emulator.stop()
