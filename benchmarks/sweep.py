@@ -21,6 +21,8 @@ The cluster's start-up is timed separately and not counted in its wall time.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -37,6 +39,13 @@ from zcam.rig.workflows.sweep import reconstruct_many
 
 FIXTURE = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "fig5"
 LAMBDAS = (0.001, 0.002, 0.003, 0.006)
+
+
+def quiet_zcam(argv: list[str]) -> None:
+    """Run a zcam command in this process, its report kept off this script's stdout."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        status = zcam(argv)
+    assert status == 0, argv
 
 
 def make_runs(folder: Path) -> tuple[list[Path], Path]:
@@ -66,10 +75,10 @@ def make_runs(folder: Path) -> tuple[list[Path], Path]:
             "--mask-pitch-mm",
             repr(float(fixture["mask_pitch_mm"])),
         ]
-        assert zcam([str(a) for a in argv]) == 0
+        quiet_zcam([str(a) for a in argv])
         runs.append(run)
     calibration = folder / "calibration.json"
-    assert zcam(["-q", "calibrate", str(runs[0]), "--ideal", "--out", str(calibration)]) == 0
+    quiet_zcam(["-q", "calibrate", str(runs[0]), "--ideal", "--out", str(calibration)])
     return runs, calibration
 
 
