@@ -117,6 +117,17 @@ def test_version_and_quiet_after_the_command(capsys):
     assert json.loads(capsys.readouterr().out)["limits"] == "ok"
 
 
+def test_json_before_the_command_works_where_the_command_has_it(capsys):
+    assert main(["--json", "-q", "plan", "sim"]) == 0
+    assert json.loads(capsys.readouterr().out)["limits"] == "ok"
+    assert main(["--json", "cache", "info"]) == 0
+    assert "max_mb" in json.loads(capsys.readouterr().out)
+    with pytest.raises(SystemExit) as refused:
+        main(["--json", "cache", "clear"])
+    assert refused.value.code == 2
+    assert "--json: `zcam cache clear` has no machine-readable output" in capsys.readouterr().err
+
+
 def test_a_reader_that_stops_early_gets_no_broken_pipe_message(tmp_path):
     from zcam.config.profile import PROFILE_DIR
 

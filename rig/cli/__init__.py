@@ -70,6 +70,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.set_defaults(quiet=False)
     parser.add_argument("--version", action="version", version=f"zcam {software_version()}")
+    parser.add_argument(
+        "--json",
+        dest="json_before_command",
+        action="store_true",
+        help="machine-readable output, for the commands that have it (also after the command)",
+    )
     subparsers = parser.add_subparsers(
         dest="command", required=True, metavar="COMMAND", parser_class=_Parser
     )
@@ -130,7 +136,16 @@ def _reader_went_away() -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one `zcam` command and return its exit code."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.json_before_command:
+        if not hasattr(args, "json"):
+            words = [args.command]
+            words += [
+                v for k, v in vars(args).items() if k.endswith("_command") and isinstance(v, str)
+            ]
+            parser.error(f"--json: `zcam {' '.join(words)}` has no machine-readable output")
+        args.json = True
     debug = bool(os.environ.get("ZCAM_DEBUG"))
     with _messages(bool(args.quiet), debug):
         try:
