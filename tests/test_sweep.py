@@ -84,6 +84,23 @@ def sequential(runs, tmp_path_factory):
     return out, outcome
 
 
+def test_the_comparison_puts_every_volume_of_the_sweep_on_one_scale(sequential, keep_figure):
+    from zcam.rig.storage.volume_figures import comparison_figure, max_projections
+
+    out, outcome = sequential
+    assert outcome.index["comparison"] == "comparison.png"
+    image = keep_figure(out / "comparison.png", "sweep-comparison.png")
+    assert image.shape[0] > image.shape[1]  # six rows of three panels: taller than wide
+    opened = [open_volume(r.out) for r in outcome.results[:2]]
+    brighter = 2 * opened[1].volume
+    rows = [
+        ("first", max_projections(opened[0].volume), opened[0].axes_mm),
+        ("doubled", max_projections(brighter), opened[1].axes_mm),
+    ]
+    panels = comparison_figure(rows).axes[:6]
+    assert [panel.images[0].get_clim() for panel in panels] == [(0.0, float(brighter.max()))] * 6
+
+
 def test_sequential_sweep_writes_each_volume_and_the_index(runs, sequential):
     out, outcome = sequential
     index = json.loads((out / "sweep.json").read_text())

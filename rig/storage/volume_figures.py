@@ -1,8 +1,8 @@
 """The figures of a volume folder: `projections.png` and `slices.png`, in millimetres.
 
 Both show the Cartesian density t on its (z, y, x) axes in mm, on one intensity scale per
-figure (0 to `vmax`, default the volume's maximum; pass a common `vmax` to compare volumes, as
-a sweep does), with a colourbar, and x and y at equal aspect. Where the true points are known
+figure (0 to `vmax`, default the volume's maximum; a common `vmax` compares volumes), with a
+colourbar, and x and y at equal aspect. Where the true points are known
 (the demo's simulated scene), they are marked as open circles: in a projection all of them, in
 a slice or a slab only those within it (a slice: within `TRUTH_SLICE_VOXELS` voxels of its
 plane), so a circle never marks a point the panel cannot show.
@@ -11,6 +11,8 @@ plane), so a circle never marks a point the panel cannot show.
 - slices.png: the three orthogonal slices through the brightest voxel, then a gallery of
   contiguous depth slabs that together cover every plane, each panel the maximum over its slab
   and titled with the slab's depth range, so every object shows in one panel of the gallery.
+- comparison.png (a sweep's folder): the three projections of every volume of the sweep, one
+  row each, all on one intensity scale (the largest value of any of them).
 
 matplotlib is imported only when a figure is drawn, and never changes the caller's backend.
 """
@@ -180,3 +182,34 @@ def write_slices(
     figure.colorbar(shown, ax=figure.axes, label="density t (a.u.)", shrink=0.6)
     figure.suptitle(title)
     figure.savefig(path, dpi=90)
+
+
+def max_projections(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The maximum-intensity projections of a (z, y, x) volume, in the order of `_VIEWS`."""
+    first, second, third = (volume.max(axis=_VIEWS[view][0]) for view in _VIEWS)
+    return first, second, third
+
+
+ComparisonRow = tuple[str, tuple[np.ndarray, np.ndarray, np.ndarray], AxesMm]
+
+
+def comparison_figure(rows: list[ComparisonRow]) -> Any:
+    """One row of projections per (title, `max_projections`, axes in mm), on one scale."""
+    from matplotlib.figure import Figure
+
+    scale = max((float(image.max()) for _, images, _ in rows for image in images), default=0.0)
+    scale = scale if scale > 0 else 1.0
+    figure = Figure(figsize=(15, 0.6 + 3.4 * len(rows)), layout="constrained")
+    grid = figure.subplots(len(rows), 3, squeeze=False)
+    for axes, (title, images, axes_mm) in zip(grid, rows, strict=True):
+        for axis, view, image in zip(axes, _VIEWS, images, strict=True):
+            shown = _panel(axis, image, axes_mm, view, scale, None)
+            axis.set_title(f"{title}: maximum over {_NAMES[_VIEWS[view][0]]}", fontsize=9)
+    figure.colorbar(shown, ax=grid.ravel().tolist(), label="density t (a.u.)", shrink=0.6)
+    figure.suptitle("one intensity scale across the sweep")
+    return figure
+
+
+def write_comparison(path: Path, rows: list[ComparisonRow]) -> None:
+    """`comparison_figure(rows)` as a PNG."""
+    comparison_figure(rows).savefig(path, dpi=90)

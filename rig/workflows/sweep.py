@@ -4,7 +4,9 @@ A sweep is every (run, setting) pair, a setting being a solver, a λ_rel and a m
 is one task, written to DIR/<run>/<setting>/ (a volume folder, `rig.storage.volumes`) with
 <setting> = `<solver>-lambda<λ>-<model>`. DIR/sweep.json indexes them: the calibration, the
 settings and, per task, its folder, status (done, kept, failed), iterations, stop reason, final
-objective and times. It is rewritten (atomically) after every finished task.
+objective and times. It is rewritten (atomically) after every finished task. Once every task
+has finished, DIR/comparison.png shows every volume's projections on one intensity scale
+(`rig.storage.volume_figures.write_comparison`).
 
 Where the tasks run:
 - on dask.distributed (the optional extra, pip install 'zcam[dask]'): by default a
@@ -46,6 +48,8 @@ from zcam.config.errors import InputError
 from zcam.config.files import write_json_atomic
 from zcam.recon.operator import usable_cores
 from zcam.recon.reconstruct import OperatorCache
+from zcam.rig.storage.volume_figures import max_projections, write_comparison
+from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows.calibrate import RunSource, as_run
 from zcam.rig.workflows.reconstruct import (
     ReconstructionSetup,
@@ -62,6 +66,7 @@ SWEEP_SCHEMA_VERSION = 1
 INDEX_NAME = "sweep.json"
 SETTING_KEYS = ("solver", "lambda_rel", "model")
 SUMMARY_NAME = "summary.json"
+COMPARISON_NAME = "comparison.png"
 
 
 @dataclass(frozen=True)
@@ -276,9 +281,12 @@ def reconstruct_many(
         )
     index["elapsed_s"] = time.perf_counter() - start
     index["tasks"] = [_task_entry(*labels[k], outcomes[k]) for k in range(len(specs))]
+    failures = [k for k, o in enumerate(outcomes) if o["status"] == "failed"]
+    if not failures:
+        _write_comparison(out / COMPARISON_NAME, labels, outcomes)
+        index["comparison"] = COMPARISON_NAME
     write_json_atomic(out / INDEX_NAME, index)
     index = json.loads((out / INDEX_NAME).read_text(encoding="utf-8"))
-    failures = [k for k, o in enumerate(outcomes) if o["status"] == "failed"]
     if failures:
         first = outcomes[failures[0]]
         raise first["exception"]
@@ -287,6 +295,17 @@ def reconstruct_many(
         for k, o in enumerate(outcomes)
     ]
     return SweepOutcome(results, index)
+
+
+def _write_comparison(
+    path: Path, labels: list[tuple[str, str]], outcomes: list[dict[str, Any]]
+) -> None:
+    """Every volume's projections on one scale, reading one volume at a time."""
+    rows = []
+    for (run, setting), outcome in zip(labels, outcomes, strict=True):
+        volume = open_volume(outcome["out"])
+        rows.append((f"{run} / {setting}", max_projections(volume.volume), volume.axes_mm))
+    write_comparison(path, rows)
 
 
 def _record(
