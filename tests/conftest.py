@@ -109,28 +109,14 @@ def keep_figure() -> Callable[[Path, str], np.ndarray]:
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _private_kernel_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """Keep kernel caches of the test run out of the user's home."""
-    previous = os.environ.get("ZCAM_CACHE_DIR")
-    os.environ["ZCAM_CACHE_DIR"] = str(tmp_path_factory.mktemp("zcam-cache"))
-    yield
-    if previous is None:
-        os.environ.pop("ZCAM_CACHE_DIR", None)
-    else:
-        os.environ["ZCAM_CACHE_DIR"] = previous
-
-
-@pytest.fixture(autouse=True, scope="session")
-def _private_runtime_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """Keep the port lock files and control sockets of the test run (rig.devices.ownership)
-    out of the user's runtime folder, so a bench `serve` never meets a test."""
-    previous = os.environ.get("ZCAM_RUNTIME_DIR")
-    os.environ["ZCAM_RUNTIME_DIR"] = str(tmp_path_factory.mktemp("rt"))
-    yield
-    if previous is None:
-        os.environ.pop("ZCAM_RUNTIME_DIR", None)
-    else:
-        os.environ["ZCAM_RUNTIME_DIR"] = previous
+def _private_folders(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Keep the kernel caches out of the user's home, and the port lock files and control
+    sockets (rig.devices.ownership) out of the user's runtime folder, so a bench `serve` never
+    meets a test."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("ZCAM_CACHE_DIR", str(tmp_path_factory.mktemp("zcam-cache")))
+        patch.setenv("ZCAM_RUNTIME_DIR", str(tmp_path_factory.mktemp("rt")))
+        yield
 
 
 @pytest.fixture(autouse=True)

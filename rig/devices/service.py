@@ -452,11 +452,12 @@ class _Client:
                 sock.close()
 
 
-def request_stop(port: str, owner: Holder) -> dict[str, Any]:
-    """Stop the stage through the port's owner; the owner's reply (`result`, `state`)."""
+def _request_once(port: str, owner: Holder, op: str) -> dict[str, Any]:
+    """One request to the port's owner on a connection of its own; its reply, or its error
+    raised."""
     client = _Client(owner, port)
     try:
-        reply = client.request("stop")
+        reply = client.request(op)
     finally:
         client.close()
     if not reply.get("ok"):
@@ -464,15 +465,14 @@ def request_stop(port: str, owner: Holder) -> dict[str, Any]:
     return reply
 
 
+def request_stop(port: str, owner: Holder) -> dict[str, Any]:
+    """Stop the stage through the port's owner; the owner's reply (`result`, `state`)."""
+    return _request_once(port, owner, "stop")
+
+
 def request_release(port: str, owner: Holder) -> None:
     """Ask a port-owning service to give its port back and exit."""
-    client = _Client(owner, port)
-    try:
-        reply = client.request("release")
-    finally:
-        client.close()
-    if not reply.get("ok"):
-        _raise_error(reply.get("error", {}), port)
+    _request_once(port, owner, "release")
 
 
 class ServiceStage:
