@@ -37,14 +37,15 @@ BAR = re.compile(r"\d+%\|")
 
 
 def json_commands(parser: argparse.ArgumentParser | None = None, path: Command = ()) -> set:
-    """Every (sub)command path whose parser has a --json option."""
+    """Every (sub)command path whose parser has a --json option (the top level's `--json`,
+    which a command without one refuses, is not a command)."""
     parser = parser or build_parser()
     found = set()
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             for name, sub in action.choices.items():
                 found |= json_commands(sub, (*path, name))
-        elif "--json" in action.option_strings:
+        elif "--json" in action.option_strings and path:
             found.add(path)
     return found
 

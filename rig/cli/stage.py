@@ -324,5 +324,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                 "--gap", action="store_true", help="MM is a gap, mapped through the geometry"
             )
             command.add_argument("--home", action="store_true", help="home before moving")
-        command.add_argument("--json", action="store_true", help="print JSON")
+        if name not in ("serve", "release"):  # these print request lines / one note
+            command.add_argument("--json", action="store_true", help="print JSON")
         command.set_defaults(func=functools.partial(_spelled, func))
