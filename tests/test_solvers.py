@@ -263,9 +263,7 @@ def test_top_eigenpairs_match_a_dense_eigensolver(two_planes):
     np.testing.assert_allclose(overlaps, np.eye(3), atol=1e-3)
 
 
-def test_eigenpairs_come_back_from_the_disk_cache_for_the_same_operator_only(
-    tmp_path, monkeypatch
-):
+def test_eigenpairs_come_back_from_the_disk_cache_for_the_same_operator_only(tmp_path, monkeypatch):
     """A second, separately built operator with the same kernel loads the first's eigenpairs
     (its Lanczos never runs); one whose kernel differs in one value computes its own, which
     match a dense solve; a damaged cache file is recomputed."""
