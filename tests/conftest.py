@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import NoReturn
@@ -106,6 +107,15 @@ def keep_figure() -> Callable[[Path, str], np.ndarray]:
         return image
 
     return keep
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Let the children the tests start receive Ctrl-C. A shell without job control starts a
+    background job (`.ci/run &`, `nohup … &`) with SIGINT ignored, and an ignored signal stays
+    ignored through exec; the tests of Ctrl-C (`zcam stage move`, `serve`, `sim serve`) would
+    then wait for an exit that never comes. A handled signal is reset to the default at exec."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(autouse=True, scope="session")
