@@ -261,7 +261,10 @@ def test_killing_a_worker_mid_sweep_still_completes_it(runs, sequential, cluster
         **OPTIONS,
     )
     assert killed, "no worker was busy when the first task finished"
-    assert all(r.status == "done" for r in outcome.results) and len(outcome.results) == 6
+    # A worker killed after writing its volume but before reporting it has its task rescheduled,
+    # and the retry finds the volume complete: "kept" (never recomputed), as DESIGN §5 says.
+    assert all(r.status in ("done", "kept") for r in outcome.results)
+    assert len(outcome.results) == 6 and any(r.status == "done" for r in outcome.results)
     expected = volumes(sequential[1])
     for key, volume in volumes(outcome).items():
         assert relative(volume, expected[key]) <= 1e-6, key
