@@ -201,6 +201,7 @@ def small(tmp_path_factory):
     return results, messages, list(folder.iterdir())
 
 
+@pytest.mark.slow
 def test_analyze_computes_without_writing_and_write_matches_the_summary(small, tmp_path):
     results, messages, left = small
     assert left == []  # nothing written, not even a kernel cache
@@ -241,6 +242,7 @@ def test_analyze_takes_keywords_only_and_names_the_argument_it_refuses():
         analysis.analyze("pinhole@abc", measurement=measurement)
 
 
+@pytest.mark.slow
 def test_write_removes_a_folder_it_created_when_a_figure_fails(small, tmp_path, mocker):
     results, _, _ = small
     mocker.patch("zcam.recon.figures.figure_4", side_effect=KeyboardInterrupt)

@@ -106,6 +106,7 @@ def test_bad_options_raise_value_error_naming_them(argv, option):
         run(argv)
 
 
+@pytest.mark.slow
 def test_analyze_small_profile_writes_figures_and_json(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("ZCAM_CACHE_DIR", str(tmp_path / "cache"))
     profile = tmp_path / "small.toml"

@@ -156,6 +156,7 @@ def test_source_depth_from_two_depths(geometric):
     assert figures["gap max rel."] <= 1e-3
 
 
+@pytest.mark.slow
 def test_scale_and_drift_with_diffraction_at_550_nm():
     truth = Truth(np.linspace(4.7, 9.6, 6), DEPTH_MM)
     options = RenderSettings(falloff=True, diffraction=True, wavelength_mm=550e-6)

@@ -87,6 +87,7 @@ def run_dir(tmp_path_factory):
     return write_run(tmp_path_factory.mktemp("runs") / "point", profile_for(6))
 
 
+@pytest.mark.slow
 def test_calibrate_writes_the_record_and_the_report(run_dir, tmp_path, capsys):
     out, report = tmp_path / "calibration.json", tmp_path / "report"
     args = parse([str(run_dir), "--out", str(out), "--report", str(report), "--json"])

@@ -89,6 +89,7 @@ def fista_volume(stack):
     return stack / "fista"
 
 
+@pytest.mark.slow
 def test_outputs_hold_the_volume_its_axes_and_the_history(fista_volume, keep_figure):
     volume, grid = read_model(fista_volume)
     assert volume.shape == grid.shape
@@ -113,6 +114,7 @@ def test_points_are_found_where_they_were(fista_volume):
         assert report.within(lateral_voxels=1, axial_voxels=1), report
 
 
+@pytest.mark.slow
 def test_tv_and_tikhonov_at_their_default_lambda_find_the_points(stack, capsys):
     for solver in ("tv", "tikhonov"):
         argv = ("--solver", solver, "--iters", "40", "--scene-margin", "0", "--json")
@@ -124,6 +126,7 @@ def test_tv_and_tikhonov_at_their_default_lambda_find_the_points(stack, capsys):
             assert report.within(lateral_voxels=1, axial_voxels=2), (solver, report)
 
 
+@pytest.mark.slow
 def test_static_sensor_uses_one_frame_and_the_sensor_model_runs(stack, capsys):
     argv = ("--planes", "farthest", "--iters", "10", "--scene-margin", "0", "--json")
     assert reconstruct(stack, "static", *argv) == 0
@@ -224,6 +227,7 @@ def test_a_calibration_for_another_sensor_is_refused(stack, capsys):
     assert "pixel pitch" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_tol_stops_on_the_relative_objective_change(stack, capsys):
     argv = ("--iters", "500", "--tol", "1e-3", "--scene-margin", "0", "--json")
     assert reconstruct(stack, "tol", *argv) == 0
@@ -234,6 +238,7 @@ def test_tol_stops_on_the_relative_objective_change(stack, capsys):
     assert printed["timings_s"]["solver_s"] > 0
 
 
+@pytest.mark.slow
 def test_binning_is_a_sensor_of_twice_the_pitch(stack, tmp_path, capsys):
     """--bin 2 against the same scene rendered onto a 24 × 32 sensor of 0.1 mm pixels."""
     assert reconstruct(stack, "binned", "--bin", "2", "--iters", "30", "--json") == 0

@@ -131,6 +131,7 @@ def test_analyze_out_that_is_a_file_is_refused(tmp_path, capsys):
     assert existing.read_bytes() == b"precious"
 
 
+@pytest.mark.slow
 def test_analyze_interrupted_leaves_no_half_written_folder(tmp_path, capsys, mocker):
     # Ctrl-C mid-analysis, raised where the first figure would be written (no real signal).
     mocker.patch("zcam.recon.figures.figure_4", side_effect=KeyboardInterrupt)

@@ -256,6 +256,7 @@ def test_sim_serve_zaber_faults_drop_and_corrupt_the_replies_they_name():
             process.kill()
 
 
+@pytest.mark.slow
 @pytest.mark.e2e
 def test_sim_serve_grbl_faults_corrupt_the_reply_they_name():
     process = _serve_with("grbl", "--faults", "corrupt_reply_to=1")

@@ -84,6 +84,7 @@ def sequential(runs, tmp_path_factory):
     return out, outcome
 
 
+@pytest.mark.slow
 def test_the_comparison_puts_every_volume_of_the_sweep_on_one_scale(sequential, keep_figure):
     from zcam.rig.storage.volume_figures import comparison_figure, max_projections
 
@@ -101,6 +102,7 @@ def test_the_comparison_puts_every_volume_of_the_sweep_on_one_scale(sequential, 
     assert [panel.images[0].get_clim() for panel in panels] == [(0.0, float(brighter.max()))] * 6
 
 
+@pytest.mark.slow
 def test_sequential_sweep_writes_each_volume_and_the_index(runs, sequential):
     out, outcome = sequential
     index = json.loads((out / "sweep.json").read_text())
@@ -126,6 +128,7 @@ def test_sequential_sweep_writes_each_volume_and_the_index(runs, sequential):
         assert relative(volume, single.model_volume) <= 1e-6, (run, setting)
 
 
+@pytest.mark.slow
 def test_resume_keeps_finished_volumes_and_computes_only_the_missing(runs, sequential, tmp_path):
     out, _ = sequential
     copy = tmp_path / "sweep"
