@@ -347,6 +347,37 @@ def test_stop_from_another_thread_halts_a_move_and_keeps_the_position(
     assert stage.move_to(resume_mm) == pytest.approx(resume_mm, abs=bench.reading_mm)
 
 
+def test_a_move_or_homing_started_while_a_stop_is_under_way_ends_at_once(
+    stage_bench: Bench, open_rig: Callable[..., Rig]
+) -> None:
+    """A stop from another thread that has begun (its flag set, waiting for the port) makes a
+    move or a homing that starts meanwhile end at once, with nothing moving; once the stop is
+    done, moves work again. (Before, the move cleared the stop's flag: on Zaber it then ran to
+    its target, the stop lost; on GRBL it met the feed hold and was refused as held.)"""
+    bench, emulator, stage = open_rig(time_scale=STOPPABLE, **stage_bench.stoppable)
+    low, high = bench.settings.soft_limits_mm
+    start_mm = min(max(bench.settings.home_reading_mm, low), high)
+    stage.move_to(start_mm)
+    placed_mm = emulator.position_mm()
+    with stage.transport.lock:  # the stop sets its flag, then waits here for the port
+        stopper = threading.Thread(target=stage.stop)
+        stopper.start()
+        deadline = time.monotonic() + 5.0
+        while not stage._stop_requested.is_set():
+            assert time.monotonic() < deadline, "the stop never began"
+            threading.Event().wait(0.001)
+        began = time.monotonic()
+        for action in (lambda: stage.move_to(10.0), stage.home):
+            with pytest.raises(StageError, match=r"interrupted by stop\(\)"):
+                action()
+        assert time.monotonic() - began < 0.5
+    stopper.join(timeout=10.0)
+    assert not stopper.is_alive()
+    assert emulator.position_mm() == placed_mm and controller_idle(emulator)
+    target_mm = round(start_mm + math.copysign(0.5, 10.0 - start_mm), 3)
+    assert stage.move_to(target_mm) == pytest.approx(target_mm, abs=bench.reading_mm)
+
+
 def test_stop_through_the_owners_socket_ends_its_move_and_a_second_owner_is_refused(
     stage_bench: Bench, open_rig: Callable[..., Rig]
 ) -> None:

@@ -557,7 +557,7 @@ class GrblStageDriver:
     def move_to(self, position_mm: float, settle_s: float = 0.0) -> float:
         """Move to an absolute reading inside the soft limits; return the read-back (mm)."""
         check_soft_limits(self.name, "move", position_mm, self.soft_limits_mm)
-        self._stop_requested.clear()
+        self._refuse_while_stopping("move")
         with self.transport.lock:
             machine = self._ready("move")
             target_mm = machine.quantize_mm(position_mm)
@@ -633,7 +633,7 @@ class GrblStageDriver:
     def home(self) -> None:
         """Run `$H` and wait for it (checked first: the cycle must not cross the soft limits);
         clears a reset or alarm condition."""
-        self._stop_requested.clear()
+        self._refuse_while_stopping("$H")
         with self.transport.lock:
             self._prepare_for_line("$H")
             s = self.controller_settings
@@ -775,6 +775,15 @@ class GrblStageDriver:
             self._stop_requested.clear()
 
     # helpers
+
+    def _refuse_while_stopping(self, command: str) -> None:
+        """A move or homing that starts while a stop (from another thread) is under way ends
+        at once, as it would have had it started a moment earlier: `stop` clears its flag only
+        once the hold is complete, so the flag is never cleared under a stop's feet and a
+        motion command never goes to a held controller to wait there for its timeout."""
+        if self._stop_requested.is_set():
+            self._dirty = True
+            raise StageError(self.name, command, detail="interrupted by stop()")
 
     def _ready(self, command: str) -> MachineMap:
         """Refuse (without sending) a move the controller's state does not allow."""

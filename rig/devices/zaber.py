@@ -276,7 +276,7 @@ class ZaberStageDriver:
         )
         command = f"move abs {self.to_microsteps(position_mm)}"
         self._check_usable(command)
-        self._stop_requested.clear()
+        self._refuse_while_stopping(command)
         start_mm = self.position()
         self._request(command)
         motion_s = move_duration_s(position_mm - start_mm, self._max_speed_mm_s, self._accel_mm_s2)
@@ -300,7 +300,7 @@ class ZaberStageDriver:
     def home(self) -> None:
         """Home the axis and wait for it; clears `WR` and a reset condition."""
         check_homing_move(self.name, "home", self.settings)
-        self._stop_requested.clear()
+        self._refuse_while_stopping("home")
         self.homed = False
         self._request("home")
         timeout_s = (
@@ -335,6 +335,12 @@ class ZaberStageDriver:
             self._stop_requested.clear()
 
     # helpers
+
+    def _refuse_while_stopping(self, command: str) -> None:
+        """A move or homing that starts while a stop is under way ends at once (the stop clears
+        its flag when it is done, never the move)."""
+        if self._stop_requested.is_set():
+            raise StageError(self.name, command, detail="interrupted by stop()")
 
     def _check_usable(self, command: str) -> None:
         if self._position_lost:
