@@ -39,7 +39,7 @@ import hashlib
 import math
 import os
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import scipy.fft
@@ -103,24 +103,37 @@ class LinearOperator(ABC):
 
     def forward(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """A x, shape `output_shape`."""
-        return self._checked_apply("forward", "x", x, out, self.output_shape)
+        return self._checked(
+            "forward", self._forward, "x", x, self.input_shape, out, self.output_shape
+        )
 
     def adjoint(self, y: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Aᵀ y, shape `input_shape`."""
-        return self._checked_apply("adjoint", "y", y, out, self.input_shape)
+        return self._checked(
+            "adjoint", self._adjoint, "y", y, self.output_shape, out, self.input_shape
+        )
 
     def normal(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """AᵀA x, shape `input_shape` (one reused intermediate of `output_shape`)."""
-        return self._checked_apply("normal", "x", x, out, self.input_shape)
+        return self._checked(
+            "normal", self._normal, "x", x, self.input_shape, out, self.input_shape
+        )
 
-    def _checked_apply(
-        self, method: str, name: str, values: np.ndarray, out: np.ndarray | None, shape: Shape
+    def _checked(
+        self,
+        method: str,
+        apply: Callable[[np.ndarray, np.ndarray], None],
+        name: str,
+        values: np.ndarray,
+        shape: Shape,
+        out: np.ndarray | None,
+        out_shape: Shape,
     ) -> np.ndarray:
+        """`apply(values, result)` after checking `values` (of `shape`) and `out`."""
         where = f"{type(self).__name__}.{method}"
-        given_shape = self.output_shape if method == "adjoint" else self.input_shape
-        values = checked(where, name, values, given_shape)
-        result = _output(where, out, shape)
-        getattr(self, f"_{method}")(values, result)
+        values = checked(where, name, values, shape)
+        result = _output(where, out, out_shape)
+        apply(values, result)
         return result
 
     def _normal(self, x: np.ndarray, out: np.ndarray) -> None:
