@@ -3,13 +3,12 @@
 Kernels are .npy files named by a key of everything they depend on (`zcam.recon.kernel`);
 beside them, .npz files hold the top eigenpairs of an operator's AᵀA (the deflated FISTA step's
 Lanczos setup, `zcam.recon.operator.LinearOperator.top_eigenpairs`), named by a digest of what
-the operator computes. The folder is `$ZCAM_CACHE_DIR/kernels`, or `~/.cache/zcam/kernels` without the variable. The
-cache holds at most `$ZCAM_CACHE_MAX_MB` megabytes (default `DEFAULT_MAX_MB`): after each new
-kernel the least recently used ones (by modification time, refreshed on every load) are
-removed until it fits, and a kernel larger than the whole cap is not kept at all. Files are
-written beside their final name and renamed into place, so a reader never sees half of one.
-`zcam cache info|clear` shows and empties it.
-"""
+the operator computes. The folder is `$ZCAM_CACHE_DIR/kernels`, or `~/.cache/zcam/kernels`
+without the variable. The cache holds at most `$ZCAM_CACHE_MAX_MB` megabytes (default
+`DEFAULT_MAX_MB`): after each new entry the least recently used ones (by modification time,
+refreshed on every load) are removed until it fits, and an entry larger than the whole cap is
+not kept at all. Files are written beside their final name and renamed into place, so a reader
+never sees half of one. `zcam cache info|clear` shows and empties it."""
 
 from __future__ import annotations
 
@@ -59,6 +58,12 @@ class CacheInfo:
     files: int
     total_bytes: int
     max_bytes: int
+    eigenpair_sets: int = 0
+    """How many of the `files` are eigenpair sets (the rest are kernels)."""
+
+    @property
+    def kernels(self) -> int:
+        return self.files - self.eigenpair_sets
 
 
 def _entries(folder: Path) -> list[tuple[float, int, Path]]:
@@ -77,7 +82,9 @@ def cache_info(folder: Path | None = None) -> CacheInfo:
     """The cache's contents and cap."""
     folder = default_cache_dir() if folder is None else folder
     entries = _entries(folder) if folder.is_dir() else []
-    return CacheInfo(folder, len(entries), sum(size for _, size, _ in entries), max_cache_bytes())
+    eigenpair_sets = sum(path.suffix == ".npz" for _, _, path in entries)
+    total_bytes = sum(size for _, size, _ in entries)
+    return CacheInfo(folder, len(entries), total_bytes, max_cache_bytes(), eigenpair_sets)
 
 
 def clear_cache(folder: Path | None = None) -> int:

@@ -274,7 +274,7 @@ def test_eigenpairs_come_back_from_the_disk_cache_for_the_same_operator_only(tmp
     first = ConvolutionOperator(values, shape, workers=1)
     expected = first.top_eigenpairs(3, rtol=1e-6)
     [entry] = tmp_path.glob("kernels/eigen-*.npz")
-    assert kernel_cache.cache_info().files == 1
+    assert kernel_cache.cache_info().files == kernel_cache.cache_info().eigenpair_sets == 1
     again = ConvolutionOperator(values.copy(), shape, workers=2)
     assert again.fingerprint() == first.fingerprint()
 

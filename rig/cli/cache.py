@@ -1,8 +1,8 @@
-"""`zcam cache info|clear`: the on-disk cache of 3D kernels.
+"""`zcam cache info|clear`: the on-disk cache of 3D kernels and of FISTA's eigenpairs.
 
 The folder is $ZCAM_CACHE_DIR/kernels (default ~/.cache/zcam/kernels) and holds at most
-$ZCAM_CACHE_MAX_MB megabytes (default 2048); the least recently used kernels go first. Kernels
-are rebuilt when missing, so clearing the cache loses nothing but the time to rebuild them.
+$ZCAM_CACHE_MAX_MB megabytes (default 2048); the least recently used entries go first. Kernels
+and eigenpairs are rebuilt when missing, so clearing loses nothing but the time to rebuild them.
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ def _info(args: argparse.Namespace) -> int:
     info = cache_info()
     figures = {
         "folder": str(info.folder),
-        "kernels": info.files,
+        "kernels": info.kernels,
+        "eigenpair_sets": info.eigenpair_sets,
         "size_mb": round(info.total_bytes / 1e6, 3),
         "max_mb": round(info.max_bytes / 1e6, 3),
     }
@@ -30,10 +31,11 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _clear(args: argparse.Namespace) -> int:
-    from zcam.recon.kernel_cache import clear_cache, default_cache_dir
+    from zcam.recon.kernel_cache import cache_info, clear_cache
 
-    removed = clear_cache()
-    print(f"{default_cache_dir()}: removed {removed} kernels")
+    info = cache_info()
+    clear_cache(info.folder)
+    print(f"{info.folder}: removed {info.kernels} kernels and {info.eigenpair_sets} eigenpair sets")
     return 0
 
 
