@@ -29,6 +29,9 @@ Conventions (DESIGN.md §3, `recon.kernel`):
   step), kept in the kernel cache on disk (`recon.kernel_cache`) under the operator's
   `fingerprint()`, so the next reconstruction with the same operator (another run of a time
   series, a sweep's next λ or worker) loads them instead of paying the Lanczos setup again.
+- BLAS runs on one thread while zcam computes eigenpairs and runs a solver
+  (`single_threaded_blas`): zcam's threads are the FFTs' `workers`, and OpenBLAS's idle threads
+  busy-wait after each call, taking the cores those run on.
 - `dottest(A)` checks that `adjoint` is the adjoint of `forward` (⟨A x, y⟩ = ⟨x, Aᵀ y⟩ for
   random x, y); every new operator should pass it.
 """
@@ -40,10 +43,12 @@ import math
 import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 
 import numpy as np
 import scipy.fft
 import scipy.sparse.linalg
+from threadpoolctl import threadpool_limits
 
 from zcam.config.errors import InputError
 from zcam.config.files import software_version
@@ -54,6 +59,19 @@ from zcam.recon.masks import Mask
 
 DTYPE = np.dtype(np.float32)
 Shape = tuple[int, ...]
+
+
+def single_threaded_blas() -> AbstractContextManager:
+    """Limit every loaded BLAS (numpy's and scipy's OpenBLAS, MKL, BLIS) to one thread inside
+    the `with` block, and restore each one's count after it (threadpoolctl).
+
+    zcam's BLAS calls are memory-bound products with a few vectors (the deflated step's
+    projections on k eigenvectors, Lanczos's orthogonalization), which a second thread does
+    not speed up; but after each call OpenBLAS's worker threads busy-wait, taking the cores
+    that the FFTs' `workers` need next. On 2 cores that made the deflated FISTA iteration at the
+    paper's size 0.18 s instead of 0.14 s (benchmarks/time_to_solution.py).
+    """
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def checked(where: str, name: str, array: np.ndarray, shape: Shape) -> np.ndarray:
@@ -92,6 +110,7 @@ class LinearOperator(ABC):
         self._eigenpairs: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
         self._normal_buffer: np.ndarray | None = None
         self._fingerprint: str | None = None
+        self._probe_image: np.ndarray | None = None
 
     @abstractmethod
     def _forward(self, x: np.ndarray, out: np.ndarray) -> None:
@@ -157,7 +176,8 @@ class LinearOperator(ABC):
         shape, signed so its sum is ≥ 0), by the power iteration of `lipschitz`, cached."""
         key = (rtol, max_iterations, seed)
         if key not in self._lipschitz:
-            self._lipschitz[key] = self._power_iteration(rtol, max_iterations, seed)
+            with single_threaded_blas():
+                self._lipschitz[key] = self._power_iteration(rtol, max_iterations, seed)
         return self._lipschitz[key]
 
     def top_eigenpairs(
@@ -165,7 +185,8 @@ class LinearOperator(ABC):
     ) -> tuple[np.ndarray, np.ndarray]:
         """The `count` + 1 largest eigenvalues of AᵀA (descending, float64) and the unit
         eigenvectors of the first `count` (float32, shape (count, *input_shape)), by Lanczos
-        (ARPACK's eigsh, from a seeded start, so the same problem gives the same vectors),
+        (ARPACK's eigsh on a basis of `lanczos_basis_size(count)` vectors, started from AᵀA
+        applied to the fingerprint's seeded probe, so the same problem gives the same vectors),
         to `rtol` relative; cached per arguments, and with `persist` in the disk cache under
         the operator's `fingerprint()`."""
         key = (count, rtol)
@@ -182,16 +203,27 @@ class LinearOperator(ABC):
             }
             stored = kernel_cache.load_arrays(path, expected) if path.exists() else None
             if stored is not None:
+                self._probe_image = None
                 self._eigenpairs[key] = (stored["values"], stored["vectors"])
                 return self._eigenpairs[key]
-        values, vectors = self._lanczos(count, rtol)
+        with single_threaded_blas():
+            values, vectors = self._lanczos(count, rtol)
         self._eigenpairs[key] = (values, vectors)
         if path is not None:
             kernel_cache.save_arrays(path, {"values": values, "vectors": vectors})
         return values, vectors
 
     def _lanczos(self, count: int, rtol: float) -> tuple[np.ndarray, np.ndarray]:
+        """eigsh from one power step on the seeded probe: the start is already weighted towards
+        the top of the spectrum, so a smaller basis converges (at the paper's size, rank 8:
+        16 evaluations on 15 vectors, against 20 on 19 from the probe itself)."""
         size = math.prod(self.input_shape)
+        start = self._taken_probe_image().ravel()
+        norm = float(np.linalg.norm(start))
+        if norm == 0.0:
+            start = self._probe().ravel()
+            norm = float(np.linalg.norm(start))
+        start /= norm
         buffer = np.empty(self.input_shape, dtype=DTYPE)
 
         def apply(vector: np.ndarray) -> np.ndarray:
@@ -199,28 +231,44 @@ class LinearOperator(ABC):
             return buffer.ravel().copy()
 
         normal = scipy.sparse.linalg.LinearOperator((size, size), matvec=apply, dtype=DTYPE)
-        start = np.random.default_rng(0).standard_normal(size).astype(DTYPE)
         values, vectors = scipy.sparse.linalg.eigsh(
-            normal, k=count + 1, which="LA", tol=rtol, v0=start, ncv=2 * count + 3
+            normal,
+            k=count + 1,
+            which="LA",
+            tol=rtol,
+            v0=start,
+            ncv=min(size, lanczos_basis_size(count)),
         )
         order = np.argsort(values)[::-1]
         top = np.ascontiguousarray(vectors[:, order[:count]].T, dtype=DTYPE)
         return values[order].astype(np.float64), top.reshape(count, *self.input_shape)
 
+    def _probe(self) -> np.ndarray:
+        return np.random.default_rng(12345).standard_normal(self.input_shape).astype(DTYPE)
+
+    def _taken_probe_image(self) -> np.ndarray:
+        """AᵀA of the seeded probe: the one `fingerprint()` kept, handed over and no longer
+        held, or evaluated now."""
+        image, self._probe_image = self._probe_image, None
+        if image is None:
+            image = np.empty(self.input_shape, dtype=DTYPE)
+            self._normal(self._probe(), image)
+        return image
+
     def fingerprint(self) -> str:
         """SHA-256 (hex) of what the operator computes: its class, shapes and zcam's version,
         and the bytes of AᵀA applied to a seeded random probe. Two operators with the same
         fingerprint give bit-identical results on that probe, which for different linear maps
-        is not a coincidence that happens; one normal evaluation, cached."""
+        is not a coincidence that happens; one normal evaluation, cached. The image is kept
+        until the next Lanczos solve starts from it (or finds its eigenpairs on disk)."""
         if self._fingerprint is None:
-            probe = np.random.default_rng(12345).standard_normal(self.input_shape)
-            image = np.empty(self.input_shape, dtype=DTYPE)
-            self._normal(probe.astype(DTYPE), image)
+            image = self._taken_probe_image()
             digest = hashlib.sha256()
             digest.update(f"{type(self).__name__};{self.input_shape};{self.output_shape};".encode())
             digest.update(f"zcam{software_version()};".encode())
             digest.update(image.tobytes())
             self._fingerprint = digest.hexdigest()
+            self._probe_image = image
         return self._fingerprint
 
     def norm_estimate(self, **options: float) -> float:
@@ -245,6 +293,12 @@ class LinearOperator(ABC):
         if x.sum(dtype=np.float64) < 0:
             np.negative(x, out=x)
         return estimate, x
+
+
+def lanczos_basis_size(count: int) -> int:
+    """ARPACK's Lanczos basis for `count` eigenvectors and the next eigenvalue: 2·count + 3
+    vectors up to count 4, count + 7 above (`LinearOperator._lanczos`)."""
+    return count + 3 + min(count, 4)
 
 
 def fft_shape(kernel_shape: Sequence[int]) -> Shape:

@@ -46,7 +46,13 @@ import scipy.sparse
 from zcam.config.errors import InputError
 from zcam.recon.grids import KernelGrid, MeasurementGrid, SceneGrid
 from zcam.recon.masks import Mask
-from zcam.recon.operator import ConvolutionOperator, LinearOperator, PlaneSubset, fft_shape
+from zcam.recon.operator import (
+    ConvolutionOperator,
+    LinearOperator,
+    PlaneSubset,
+    fft_shape,
+    lanczos_basis_size,
+)
 from zcam.recon.resample import SensorWindow, largest_inside_grid, resample_stack
 from zcam.recon.sensor_model import PixelFootprint, sensor_exact_operator
 from zcam.recon.solvers import DEFLATED_RANK, SOLVERS, SolverResult
@@ -493,10 +499,10 @@ COMPLEX_BYTES = 8
 # eigenvectors and, transiently, up to k/2 more (`DeflatedMetric._support_gram`).
 SOLVER_BUFFERS = {"fista": (7, 5), "tv": (20, 5), "tikhonov": (8, 4)}
 # Normal-operator evaluations of the eigenvalue setup: the power iteration for λ₁ (5 or 6 at
-# the paper's size, to 1e-4), or for FISTA's deflated step Lanczos (measured: 21 at rank 8 at
-# the paper's size, about 17 at rank 2 for 512 × 640 binned frames, ARPACK restarting more
-# with fewer vectors).
-EIGENVALUE_PAIRS = {"fista": 20, "tv": 6, "tikhonov": 6}
+# the paper's size, to 1e-4), or for FISTA's deflated step Lanczos with its start (measured:
+# 17 at rank 8 at the paper's size; about 17 at rank 2 for 512 × 640 binned frames from a
+# random start, ARPACK restarting more with fewer vectors).
+EIGENVALUE_PAIRS = {"fista": 17, "tv": 6, "tikhonov": 6}
 # Planes (for x and y) and rows (for z) of the FFT size that `MachineRates.measure` transforms.
 RATE_PLANES = 8
 RATE_ROWS = 16
@@ -661,10 +667,10 @@ class MachineRates:
 
 
 def lanczos_volumes(rank: int) -> int:
-    """Scene-shaped float32 arrays the rank-k eigen solve holds at its peak: ARPACK's 2k + 3
-    Lanczos vectors and 3 work vectors, two in the operator callback, the k + 1 Ritz vectors
-    eigsh returns and the k kept of them."""
-    return (2 * rank + 3) + 3 + 2 + (rank + 1) + rank
+    """Scene-shaped float32 arrays the rank-k eigen solve holds at its peak: ARPACK's
+    `lanczos_basis_size(k)` Lanczos vectors and 3 work vectors, its start, two in the operator
+    callback, the k + 1 Ritz vectors eigsh returns and the k kept of them."""
+    return lanczos_basis_size(rank) + 3 + 1 + 2 + (rank + 1) + rank
 
 
 def deflation_rank(plan: ProblemPlan, solver_buffers: int = SOLVER_BUFFERS["fista"][0]) -> int:

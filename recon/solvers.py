@@ -34,7 +34,7 @@ A solver is a step function plus a prox:
   doubles it when the sufficient-decrease test fails. Every rule keeps the test in its metric
   and grows the metric when it fails. A t is carried along the iterates, so an iteration costs
   one forward and one adjoint (the deflated step adds k-vector projections, about half a pair
-  at the paper's size, and about 20 normal evaluations of Lanczos setup). `restart=True` adds
+  at the paper's size, and 17 normal evaluations of Lanczos setup). `restart=True` adds
   O'Donoghue & Candès's gradient restart.
   Evidence (benchmarks/time_to_solution.py, the Fig. 5 stack, resampled, λ_rel 0.003): a
   mask's kernel is non-negative, so λ₁ (its mean) stands alone and the spectrum falls steeply,
@@ -69,7 +69,7 @@ from tqdm import tqdm
 
 from zcam.config.errors import InputError
 from zcam.config.recon import ReconSettings
-from zcam.recon.operator import DTYPE, LinearOperator, checked
+from zcam.recon.operator import DTYPE, LinearOperator, checked, single_threaded_blas
 
 LIPSCHITZ_MARGIN = 1.01
 BACKTRACK_FACTOR = 2.0
@@ -184,8 +184,30 @@ def run(
     if not (math.isfinite(tol) and tol >= 0):
         raise InputError(f"tol: expected a finite value ≥ 0, got {tol}")
     start = time.perf_counter()
-    method.setup()
-    setup_s = time.perf_counter() - start
+    with single_threaded_blas():
+        method.setup()
+        setup_s = time.perf_counter() - start
+        history, iteration, reason = _iterate(method, max_iterations, tol, callback, progress)
+    return SolverResult(
+        volume=method.volume.copy(),
+        history=history,
+        iterations=iteration,
+        stop_reason=reason,
+        lambda_abs=method.lambda_abs,
+        elapsed_s=time.perf_counter() - start,
+        solver=method.name,
+        setup_s=setup_s,
+    )
+
+
+def _iterate(
+    method: Method,
+    max_iterations: int,
+    tol: float,
+    callback: Callback | None,
+    progress: bool | None,
+) -> tuple[dict[str, list[float]], int, StopReason]:
+    """`run`'s steps after setup: the history, the last iteration and why it stopped."""
     history: dict[str, list[float]] = {"objective": [], "residual": [], "change": []}
     reason, iteration = StopReason.MAX_ITERATIONS, 0
     with tqdm(
@@ -213,16 +235,7 @@ def run(
             if should_stop(history, tol):
                 reason = StopReason.TOLERANCE
                 break
-    return SolverResult(
-        volume=method.volume.copy(),
-        history=history,
-        iterations=iteration,
-        stop_reason=reason,
-        lambda_abs=method.lambda_abs,
-        elapsed_s=time.perf_counter() - start,
-        solver=method.name,
-        setup_s=setup_s,
-    )
+    return history, iteration, reason
 
 
 def _check_problem(

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from zcam.config.recon import ReconSettings
 from zcam.recon.grids import MeasurementGrid, SceneGrid
 from zcam.recon.kernel import kernel
 from zcam.recon.masks import mask_from_name
-from zcam.recon.operator import ConvolutionOperator
+from zcam.recon.operator import ConvolutionOperator, LinearOperator
 from zcam.recon.solvers import (
     StopReason,
     TotalVariationProx,
@@ -162,6 +163,41 @@ def test_loop_stops_on_tolerance_and_on_callback(three_planes, sparse_truth):
     assert [objective for _, objective in seen] == stopped.history["objective"]
 
 
+def blas_threads() -> set[int]:
+    return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+
+class RecordingBlasThreads(LinearOperator):
+    """`operator`, noting the BLAS thread counts at each of its applications."""
+
+    def __init__(self, operator: LinearOperator) -> None:
+        super().__init__(operator.input_shape, operator.output_shape)
+        self.operator, self.seen = operator, set()
+
+    def _forward(self, x, out):
+        self.seen |= blas_threads()
+        self.operator._forward(x, out)
+
+    def _adjoint(self, y, out):
+        self.seen |= blas_threads()
+        self.operator._adjoint(y, out)
+
+
+@pytest.mark.parametrize("solver", ["fista", "tikhonov", "tv"])
+def test_blas_runs_on_one_thread_while_a_solver_runs_and_is_restored_after(
+    three_planes, sparse_truth, solver
+):
+    """Setup included (the deflated step's Lanczos); its busy-waiting threads would take the
+    cores the FFT workers need."""
+    op, _ = three_planes
+    _, data = sparse_truth
+    recording = RecordingBlasThreads(op)
+    with threadpool_limits(limits=2, user_api="blas"):
+        solve(recording, data, ReconSettings(solver=solver, iterations=3), progress=False)
+        assert blas_threads() == {2}
+    assert recording.seen == {1}
+
+
 def test_zero_data_gives_zero_volume(three_planes):
     op, _ = three_planes
     zero = np.zeros(op.output_shape, dtype=np.float32)
@@ -261,6 +297,32 @@ def test_top_eigenpairs_match_a_dense_eigensolver(two_planes):
     np.testing.assert_allclose(values, eigenvalues[::-1][:4], rtol=1e-4)
     overlaps = np.abs(top_vectors.reshape(3, -1) @ vectors[:, ::-1][:, :3])
     np.testing.assert_allclose(overlaps, np.eye(3), atol=1e-3)
+
+
+def test_the_disk_caches_fingerprint_costs_a_cold_eigen_solve_no_extra_evaluation(
+    tmp_path, monkeypatch
+):
+    """Lanczos starts from AᵀA of the fingerprint's probe, so fingerprinting (to look the
+    eigenpairs up on disk) and solving evaluate AᵀA as often as solving alone, with the same
+    eigenvalues."""
+    monkeypatch.setenv("ZCAM_CACHE_DIR", str(tmp_path))
+    values, shape = model(7.5, 8.5)
+    evaluations = {}
+    results = {}
+    for persist in (False, True):
+        op = ConvolutionOperator(values, shape, workers=1)
+        calls = []
+
+        def counted(x, out, calls=calls, normal=op._normal):
+            calls.append(1)
+            normal(x, out)
+
+        monkeypatch.setattr(op, "_normal", counted)
+        results[persist] = op.top_eigenpairs(3, rtol=1e-6, persist=persist)
+        evaluations[persist] = len(calls)
+    assert list(tmp_path.glob("kernels/eigen-*.npz")), "persist=True wrote no cache entry"
+    assert evaluations[True] == evaluations[False] > 3
+    np.testing.assert_array_equal(results[True][0], results[False][0])
 
 
 def test_eigenpairs_come_back_from_the_disk_cache_for_the_same_operator_only(tmp_path, monkeypatch):
