@@ -210,13 +210,20 @@ def test_sweep_through_the_command_line(runs, tmp_path, capsys):
 @pytest.fixture(scope="module")
 def cluster():
     distributed = pytest.importorskip("distributed")
-    with (
-        distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
-        ) as local,
-        distributed.Client(local) as client,
-    ):
+    with sweep.local_cluster(distributed, 2) as local, distributed.Client(local) as client:
         yield local, client
+
+
+@pytest.mark.slow
+def test_local_cluster_workers_keep_glibcs_allocator_and_one_blas_thread(cluster):
+    """distributed's MALLOC_TRIM_THRESHOLD_ is left out (it made every FFT temporary page-fault),
+    its thread limits are kept."""
+    _, client = cluster
+    client.wait_for_workers(2)
+    names = ("MALLOC_TRIM_THRESHOLD_", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
+    seen = client.run(lambda: [os.environ.get(name) for name in names])
+    assert len(seen) == 2
+    assert all(values == [None, "1", "1"] for values in seen.values()), seen
 
 
 @pytest.mark.slow

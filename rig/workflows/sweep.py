@@ -12,10 +12,12 @@ Where the tasks run:
 - on dask.distributed (the optional extra, pip install 'zcam[dask]'): by default a
   `LocalCluster` of worker processes sized to the machine, one thread each, with the FFT
   threads of a task set to cores // workers so that the transforms never oversubscribe the
-  cores; or, with `scheduler="tcp://host:8786"`, an existing cluster, where each task uses one
-  FFT thread per worker thread. The client sends each worker only the task's description (paths
-  and options): the worker opens the run and reads its frames from the run's Zarr itself,
-  and returns the small summary; the volume goes straight to DIR. A worker keeps its operators
+  cores, and glibc's allocator left as it is (`local_cluster`); or, with
+  `scheduler="tcp://host:8786"`, an existing cluster, where each task uses one FFT thread per
+  worker thread (its workers should leave MALLOC_TRIM_THRESHOLD_ unset, see `local_cluster`).
+  The client sends each worker only the task's description (paths and options): the worker
+  opens the run and reads its frames from the run's Zarr itself, and returns the small
+  summary; the volume goes straight to DIR. A worker keeps its operators
   (`recon.reconstruct.OperatorCache`, one per worker thread), so the kernel, its spectrum and
   the operator's eigenpairs are built once per geometry, not once per task. A worker that dies
   mid-task has its task rescheduled by the scheduler (up to its `allowed-failures`).
@@ -354,6 +356,22 @@ def _run_sequential(
     return [done[k] for k in range(len(specs))]
 
 
+def local_cluster(distributed: Any, workers: int) -> Any:
+    """A `LocalCluster` of `workers` processes with one thread each, whose workers start with
+    distributed's BLAS and OpenMP thread limits but glibc's own allocator settings: distributed
+    also sets MALLOC_TRIM_THRESHOLD_=65536, and setting it fixes glibc's mmap threshold at
+    128 kB, so every FFT temporary above that (a plane's transform) is mapped, faulted in and
+    unmapped again; at the paper's size that made each FISTA iteration 37 % slower."""
+    import dask
+
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}))
+    environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        return distributed.LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0"
+        )
+
+
 def _run_distributed(
     distributed: Any,
     specs: list[dict[str, Any]],
@@ -371,12 +389,7 @@ def _run_distributed(
         workers, fft_workers = _local_cluster_size(len(specs), peak_bytes)
         if n_workers is not None:
             workers, fft_workers = n_workers, max(1, usable_cores() // n_workers)
-        cluster = distributed.LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=":0",
-        )
+        cluster = local_cluster(distributed, workers)
         client = distributed.Client(cluster)
         index["scheduler"] = f"LocalCluster({workers} workers, 1 thread, {fft_workers} FFT)"
     else:
