@@ -8,7 +8,8 @@ The independent fixture's mseq-2-8 stack is imported twice (two noise seeds) as 
 (FISTA, sensor model, no scene margin: a 64 × 114 × 171 scene), through `reconstruct_many`:
 once in a child process pinned to one core (the serial time the ideal is measured against),
 once in this process (each task using every core for its FFTs: what a sweep without dask
-gets), and once on a fresh LocalCluster(2 workers, 1 thread, 1 FFT thread each). Figures: the
+gets), and once on a fresh LocalCluster(2 workers, 1 thread, 1 FFT thread each; the one
+`reconstruct_many` starts, `rig.workflows.sweep.local_cluster`). Figures: the
 wall times, the speed-up over each sequential run, the ideal for the cores used
 (min(cores, workers) over one core), the efficiency (one-core time / (workers × cluster time)),
 the sum of the tasks' own times on the cluster, and the per-task overhead:
@@ -16,12 +17,19 @@ the sum of the tasks' own times on the cluster, and the per-task overhead:
 time a worker spends on a task outside `execute` (scheduling, transfer, start-up), spread over
 the tasks (a task's time is `TaskResult.task_s`, from opening the run to the written volume).
 The cluster's start-up is timed separately and not counted in its wall time.
+Each phase starts with an empty kernel cache of its own (`fresh_cache`): without that, the
+first phase paid for the kernels and the eigenpairs of every later one. The machine's own
+ceiling, without dask: each run's 4 tasks in its own one-core child, both
+children at once on different cores (`pinned_pair_s`, the slower child's wall time), its
+efficiency (one-core time / (2 × pinned pair)), and the cluster's time over it (what dask adds
+beyond two cores sharing memory and cache).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import io
 import json
 import os
@@ -35,7 +43,7 @@ import numpy as np
 from printing import print_figures
 
 from zcam.rig.cli import main as zcam
-from zcam.rig.workflows.sweep import reconstruct_many
+from zcam.rig.workflows.sweep import local_cluster, reconstruct_many
 
 FIXTURE = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "fig5"
 LAMBDAS = (0.001, 0.002, 0.003, 0.006)
@@ -87,15 +95,20 @@ def sweep_options(iterations: int) -> tuple[list[dict[str, object]], dict[str, o
     return settings, dict(iterations=iterations, scene_margin=0, progress=False)
 
 
-def one_core_child(folder: Path, iterations: int) -> int:
-    """In the pinned child: the sweep one task after another; prints its wall time."""
+def fresh_cache(folder: Path, phase: str) -> None:
+    """An empty kernel cache for the next phase (and the processes it starts), so that each
+    pays for its own kernels and eigenpairs as a first sweep of a new geometry does."""
+    os.environ["ZCAM_CACHE_DIR"] = str(folder / f"cache-{phase}")
+
+
+def one_core_child(folder: Path, iterations: int, runs: list[str]) -> int:
+    """In the pinned child: the sweep of `runs` one task after another; prints its wall time."""
     settings, options = sweep_options(iterations)
-    runs = [folder / "run0", folder / "run1"]
     start = time.perf_counter()
     reconstruct_many(
-        runs,
+        [folder / run for run in runs],
         folder / "calibration.json",
-        folder / "one-core",
+        folder / f"one-core-{'-'.join(runs)}",
         settings=settings,
         use_dask=False,
         **options,
@@ -104,24 +117,36 @@ def one_core_child(folder: Path, iterations: int) -> int:
     return 0
 
 
-def one_core_sequential(folder: Path, iterations: int) -> float:
-    """The sequential sweep in a child process whose affinity is one core (1 FFT thread)."""
-    core = min(os.sched_getaffinity(0))
-    child = subprocess.run(
-        [
-            sys.executable,
-            __file__,
-            "--one-core-child",
-            str(folder),
-            "--iterations",
-            str(iterations),
-        ],
-        preexec_fn=lambda: os.sched_setaffinity(0, {core}),
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return float(json.loads(child.stdout.splitlines()[-1])["seconds"])
+def one_core_children(folder: Path, iterations: int, parts: list[list[str]]) -> list[float]:
+    """The sequential sweep of each part of the runs in its own child process, all at once,
+    child k pinned to the k-th core of this process (1 FFT thread each); their wall times."""
+    cores = sorted(os.sched_getaffinity(0))
+    pins = [
+        functools.partial(os.sched_setaffinity, 0, {cores[k % len(cores)]})
+        for k in range(len(parts))
+    ]
+    children = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                "--one-core-child",
+                str(folder),
+                "--iterations",
+                str(iterations),
+                "--runs",
+                ",".join(runs),
+            ],
+            preexec_fn=pins[k],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        for k, runs in enumerate(parts)
+    ]
+    outputs = [child.communicate()[0] for child in children]
+    assert all(child.returncode == 0 for child in children)
+    return [float(json.loads(out.splitlines()[-1])["seconds"]) for out in outputs]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,9 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--iterations", type=int, default=50)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--one-core-child", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--runs", default="run0,run1", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.one_core_child:
-        return one_core_child(args.one_core_child, args.iterations)
+        return one_core_child(args.one_core_child, args.iterations, args.runs.split(","))
     import distributed
 
     settings, options = sweep_options(args.iterations)
@@ -139,16 +165,23 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as temporary:
         folder = Path(temporary)
         runs, calibration = make_runs(folder)
-        figures["sequential_one_core_s"] = one_core_sequential(folder, args.iterations)
+        fresh_cache(folder, "one-core")
+        [figures["sequential_one_core_s"]] = one_core_children(
+            folder, args.iterations, [["run0", "run1"]]
+        )
+        fresh_cache(folder, "pinned-pair")
+        figures["pinned_pair_s"] = max(
+            one_core_children(folder, args.iterations, [["run0"], ["run1"]])
+        )
+        fresh_cache(folder, "sequential")
         start = time.perf_counter()
         sequential = reconstruct_many(
             runs, calibration, folder / "sequential", settings=settings, use_dask=False, **options
         )
         figures["sequential_s"] = time.perf_counter() - start
+        fresh_cache(folder, "dask")
         start = time.perf_counter()
-        cluster = distributed.LocalCluster(
-            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
-        )
+        cluster = local_cluster(distributed, 2)
         figures["cluster_start_s"] = time.perf_counter() - start
         with cluster:
             start = time.perf_counter()
@@ -171,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             speed_up_over_sequential=figures["sequential_s"] / figures["dask_s"],
             ideal_speed_up=ideal,
             efficiency=figures["sequential_one_core_s"] / figures["dask_s"] / ideal,
+            pinned_pair_efficiency=figures["sequential_one_core_s"] / figures["pinned_pair_s"] / 2,
+            dask_over_pinned_pair=figures["dask_s"] / figures["pinned_pair_s"],
             sequential_task_s=[round(r.task_s, 2) for r in sequential.results],
             dask_task_s=[round(r.task_s, 2) for r in parallel.results],
             per_task_overhead_s=(figures["dask_s"] * workers - task_s) / tasks,
