@@ -10,8 +10,12 @@ Soft limits are stage readings in mm; a move outside them is refused, never clip
 
 A bench profile marks the values its user must supply with a string starting `FILL IN`; any such
 value is reported by `zcam config check`. With a real port the soft limits, the steps per mm and
-the home switch (`home_direction`, `home_position_mm`) must be written in the profile, never taken
-from a default: a wrong default could drive the sensor into the mask.
+(for GRBL) the home switch (`home_direction`, `home_position_mm`) must be written in the profile,
+never taken from a default: a wrong default could drive the sensor into the mask. A Zaber axis
+homes one way only, to its home sensor at the low end of its travel, and then reads 0: its
+`home_direction` is "negative" and its home reading 0, and a Zaber whose readings grow away from
+the mask (it homes toward it) is refused unless the gap at its home sensor (one pull-off below 0)
+is at least `geometry.min_safe_gap_mm`: no carriage position is closer.
 
 Homing (DESIGN.md §6). The homing cycle travels in `home_direction` (of the stage reading) until
 its switch, then pulls off by `homing_pulloff_mm`; the stage then reads `home_position_mm`, so the
@@ -156,13 +160,16 @@ class _StageCommon(Settings):
         low, high = self.soft_limits_mm
         far = high if self.home_sign > 0 else low
         if self.home_sign * (self.home_reading_mm - far) < 0:
-            side = "at or above" if self.home_sign > 0 else "at or below"
-            raise ValueError(
-                f"home_position_mm: expected a home position {side} the soft limit {far} mm "
-                f"(home_direction {self.home_direction!r}: the sensor visits only positions "
-                f"between the mask and home), got {self.home_position_mm}"
-            )
+            raise ValueError(self._home_inside_the_soft_limits(far))
         return self
+
+    def _home_inside_the_soft_limits(self, far_mm: float) -> str:
+        side = "at or above" if self.home_sign > 0 else "at or below"
+        return (
+            f"home_position_mm: expected a home position {side} the soft limit {far_mm} mm "
+            f"(home_direction {self.home_direction!r}: the sensor visits only positions "
+            f"between the mask and home), got {self.home_position_mm}"
+        )
 
     @property
     def home_sign(self) -> int:
@@ -255,7 +262,7 @@ class GrblStage(_StageCommon):
         for number, value in self.controller_settings_by_number().items():
             if number == 23:
                 bit = 1 << self.axis_index
-                if (int(value) & bit) != (derived[23] & bit):
+                if (int(value) & bit) != (int(derived[23]) & bit):
                     raise ValueError(
                         f"controller_settings: $23={value:g} homes the {self.axis} axis the other "
                         f"way from home_direction {self.home_direction!r}"
@@ -311,6 +318,7 @@ class ZaberStage(_StageCommon):
     """
 
     kind: Literal["zaber"] = "zaber"
+    home_direction: Literal["positive", "negative"] = "negative"
     address: Annotated[Int, Field(ge=1, le=99)] = 1
     axis_number: Annotated[Int, Field(ge=1, le=9)] = 1
     microsteps_per_mm: PositiveFloat = 20997.375
@@ -324,10 +332,40 @@ class ZaberStage(_StageCommon):
     def _no_placeholder_zaber(cls, value: Any) -> Any:
         return reject_placeholder(value)
 
+    @field_validator("home_direction")
+    @classmethod
+    def _homes_to_the_low_end(cls, value: str) -> str:
+        if value != "negative":
+            raise ValueError(
+                f"expected 'negative': a Zaber axis homes to its home sensor at the low end of "
+                f"its travel and then reads 0, got {value!r}"
+            )
+        return value
+
+    @field_validator("home_position_mm")
+    @classmethod
+    def _reads_zero_once_homed(cls, value: float | None) -> float | None:
+        if value is not None and value != 0.0:
+            raise ValueError(
+                f"expected 0.0 (or leave it out): a Zaber axis reads 0 once homed, got {value}"
+            )
+        return value
+
     @model_validator(mode="after")
     def _bench_fields(self) -> ZaberStage:
-        self._require_for_bench("soft_limits_mm", "microsteps_per_mm", *_HOMING_KEYS)
+        self._require_for_bench("soft_limits_mm", "microsteps_per_mm")
         return self
+
+    @property
+    def home_reading_mm(self) -> float:
+        """0: the device's home sensor, the low end of its travel."""
+        return 0.0
+
+    def _home_inside_the_soft_limits(self, far_mm: float) -> str:
+        return (
+            f"soft_limits_mm: expected soft limits at or above 0 mm (a Zaber axis homes to "
+            f"reading 0, the low end of its travel), got [{far_mm}, {self.soft_limits_mm[1]}]"
+        )
 
 
 StageSettings = Annotated[GrblStage | ZaberStage, Field(discriminator="kind")]
@@ -350,7 +388,9 @@ def check_homing_geometry(
                 f"geometry.min_safe_gap_mm ({safe_mm} mm) behind the mask, but {limit_mm} mm gives "
                 f"a gap of {gap_mm:.4g} mm through geometry"
             )
-    if stage.home_sign * geometry.gap_per_stage_mm < 0:
+    if isinstance(stage, ZaberStage) and geometry.gap_per_stage_mm > 0:
+        _check_zaber_homes_clear_of_the_mask(stage, geometry)
+    elif stage.home_sign * geometry.gap_per_stage_mm < 0:
         away = "positive" if geometry.gap_per_stage_mm > 0 else "negative"
         raise ValueError(
             f"stage.home_direction: {stage.home_direction!r} homes toward the mask "
@@ -368,14 +408,30 @@ def check_homing_geometry(
         )
 
 
+def _check_zaber_homes_clear_of_the_mask(stage: ZaberStage, geometry: GeometrySettings) -> None:
+    """A Zaber axis whose readings grow away from the mask homes toward it, to its home sensor
+    at the low end of its travel: no carriage position comes closer than the sensor's, which
+    must keep the gap."""
+    switch_mm = stage.switch_reading_mm
+    gap_mm = geometry.gap_mm(switch_mm)
+    if not gap_mm >= geometry.min_safe_gap_mm:
+        raise ValueError(
+            f"geometry.gap_at_stage_zero_mm: a Zaber axis homes toward the mask here "
+            f"(geometry.gap_per_stage_mm = {geometry.gap_per_stage_mm:g}), to its home sensor at "
+            f"stage reading {switch_mm:g} mm, where the gap is {gap_mm:.4g} mm, below "
+            f"geometry.min_safe_gap_mm ({geometry.min_safe_gap_mm} mm); mount the stage so that "
+            f"home is away from the mask (gap_per_stage_mm = -1)"
+        )
+
+
 def default_sim_home_direction(profile: Any) -> Any:
-    """A raw profile (dict) whose simulated stage states no `home_direction`, given the one away
-    from the mask (the sign of `geometry.gap_per_stage_mm`); anything else unchanged. A real stage
-    must state it (it has no safe default)."""
+    """A raw profile (dict) whose simulated GRBL stage states no `home_direction`, given the one
+    away from the mask (the sign of `geometry.gap_per_stage_mm`); anything else unchanged. A real
+    stage must state it (it has no safe default); a Zaber axis homes one way only."""
     if not isinstance(profile, dict):
         return profile
     stage, geometry = profile.get("stage"), profile.get("geometry", {})
-    if not isinstance(stage, dict) or "home_direction" in stage:
+    if not isinstance(stage, dict) or "home_direction" in stage or stage.get("kind") == "zaber":
         return profile
     if stage.get("port", SIM_PORT) != SIM_PORT or not isinstance(geometry, dict):
         return profile

@@ -88,6 +88,7 @@ class ZaberEmulatorSettings:
     max_speed_mm_s: float = 5.0
     accel_mm_s2: float = 50.0
     travel_mm: float = 20.0
+    home_reading_mm: float = 0.0  # what `home` leaves the reading at: 0 on a stock device
     device_id: int = 50081
     peripheral_id: int = 0
     serial_number: int = 12345
@@ -253,7 +254,7 @@ class ZaberEmulator(PtyDevice):
             while self._then and self._motion is None:
                 step, target_mm, speed_mm_s = self._then.pop(0)
                 if step == "reference":
-                    self._mech.reference(0.0)
+                    self._mech.reference(self.config.home_reading_mm)
                     self._warnings.discard("WR")
                 else:
                     stalls, self._stall_pending = self._stall_pending, False

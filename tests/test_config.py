@@ -139,7 +139,7 @@ EXAMPLES: dict[str, dict[str, Any]] = {
         "home_position_mm": 12.0,
         "controller_settings": {"$22": 1.0},
     },
-    "ZaberStage": {"home_position_mm": 12.0},
+    "ZaberStage": {"home_position_mm": 0.0},
     "ReconSettings": {"lambda_rel": 0.01, "roi": [0, 0, 64, 48]},
     "PlanSettings": {"spacing": "explicit", "gaps_mm": [5.0, 6.0]},
     "PointsScene": {"weights": [1.0]},

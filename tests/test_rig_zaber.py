@@ -34,7 +34,7 @@ SETTINGS = ZaberStage(
     soft_limits_mm=(0.0, 15.0), timeout_margin_s=0.2, reply_timeout_s=0.25, poll_interval_s=0.002
 )
 MICROSTEP_MM = 1.0 / SETTINGS.microsteps_per_mm
-SECOND_MOVE = 13  # the second move's `move abs` (its pre-move `get pos` is 12)
+SECOND_MOVE = 14  # the second move's `move abs` (its pre-move `get pos` is 13)
 
 
 WIRES = {
@@ -96,6 +96,25 @@ def _homed(emulator: ZaberEmulator, settings: ZaberStage = SETTINGS) -> ZaberSta
 
 
 # --- against the emulator --------------------------------------------------------------------
+
+
+def test_homing_must_end_at_reading_zero_or_the_stage_stays_unhomed() -> None:
+    """A device whose home was configured to read elsewhere contradicts the profile's home
+    (reading 0): the driver raises an alarm and refuses moves, instead of trusting it."""
+    with _emulator(home_reading_mm=3.0) as emulator:
+        stage = ZaberStageDriver(SETTINGS, port=emulator.port)
+        stage.connect()
+        with pytest.raises(
+            StageAlarm, match=r"homing ended at reading 3\.0000 mm, not at the home"
+        ):
+            stage.home()
+        assert stage.needs_homing
+        sent = emulator.received
+        with pytest.raises(StageError, match="not homed"):
+            stage.move_to(5.0)
+        assert b"move" not in emulator.received[len(sent) :]
+    with _emulator() as emulator:
+        assert _homed(emulator).position() == 0.0
 
 
 def test_moves_poll_get_pos_until_idle_and_read_back_the_device_microsteps(

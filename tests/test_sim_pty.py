@@ -160,7 +160,7 @@ def _sim_profile_text(kind: str, faults: str) -> str:
     text = SIM_PROFILE.replace('[stage]\nkind = "grbl"', f'[stage]\nkind = "{kind}"')
     assert f'kind = "{kind}"' in text
     if kind != "grbl":  # the GRBL controller's own keys, and a Zaber that homes to reading 0
-        text = re.sub(r"(?m)^steps_per_mm = .*\n", "", text)
+        text = re.sub(r"(?m)^(steps_per_mm|home_direction|home_position_mm) = .*\n", "", text)
         text = text.replace("gap_at_stage_zero_mm = 0.0", "gap_at_stage_zero_mm = 3.0")
         text = text.replace("soft_limits_mm = [4.0, 11.0]", "soft_limits_mm = [1.0, 8.0]")
         text = re.sub(r"(?m)^\[stage\.controller_settings\]\n(?:[^\[\n].*\n|\n)*", "", text)

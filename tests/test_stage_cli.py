@@ -163,14 +163,14 @@ def test_bench_profile_check_lists_every_value_to_fill_in(
     err = capsys.readouterr().err
     assert code == 2
     missing = {m.group(1) for m in re.finditer(rf"{name}\.toml: ([a-z_.]+):", err)}
+    homing = {"stage.home_direction", "stage.home_position_mm"} if name == "bench-grbl" else set()
     assert missing == {
         "sensor.pixel_pitch_mm",
         "geometry.gap_at_stage_zero_mm",
         "stage.port",
         "stage.soft_limits_mm",
-        "stage.home_direction",
-        "stage.home_position_mm",
         f"stage.{steps_field}",
+        *homing,
     }
 
 
@@ -184,7 +184,8 @@ def test_bench_profile_once_filled_in_is_valid(name: str) -> None:
     profile = parse_profile(re.sub(r'"FILL IN:[^"]*"', fill, text), source=name)
     assert profile.stage.port == "/dev/ttyUSB0"
     assert profile.stage.soft_limits_mm == (0.5, 12.0)
-    assert (profile.stage.home_direction, profile.stage.home_reading_mm) == ("positive", 12.5)
+    home = ("positive", 12.5) if name == "bench-grbl" else ("negative", 0.0)  # Zaber: its sensor
+    assert (profile.stage.home_direction, profile.stage.home_reading_mm) == home
     assert profile.geometry.gap_mm(1.0) == pytest.approx(5.2)
 
 
@@ -246,6 +247,49 @@ def test_config_check_refuses_homing_or_limits_that_could_reach_the_mask(
     err = capsys.readouterr().err
     assert code == 2
     assert re.search(keys, err), err
+
+
+@pytest.mark.parametrize(
+    ("replace", "keys"),
+    [
+        (
+            ('port = "sim"', 'port = "sim"\nhome_direction = "positive"'),
+            r"stage\.home_direction: "
+            r"expected 'negative': a Zaber axis homes to its home sensor at the low end",
+        ),
+        (
+            ('port = "sim"', 'port = "sim"\nhome_position_mm = 12.0'),
+            r"stage\.home_position_mm: "
+            r"expected 0\.0 .*a Zaber axis reads 0 once homed, got 12\.0",
+        ),
+        (
+            ("gap_at_stage_zero_mm = 2.0", "gap_at_stage_zero_mm = 1.2"),
+            r"geometry\.gap_at_stage_zero_mm: a Zaber axis homes toward the mask here .* stage "
+            r"reading -1 mm, where the gap is 0\.2 mm, below geometry\.min_safe_gap_mm \(0\.5 mm\)",
+        ),
+        (
+            ("soft_limits_mm = [0.5, 9.0]", "soft_limits_mm = [-0.5, 9.0]"),
+            r"stage\.soft_limits_mm: expected soft limits at or above 0 mm \(a Zaber axis homes",
+        ),
+    ],
+)
+def test_config_check_refuses_a_zaber_profile_that_its_homing_contradicts(
+    replace: tuple[str, str], keys: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A Zaber axis homes one way only, to reading 0 at the low end of its travel: a profile
+    that says otherwise, or whose gap at the home sensor is too small, is refused; the same
+    profile with the gap opening the other way (homing away from the mask) is accepted."""
+    text = PROFILE.format(kind="zaber")
+    assert replace[0] in text
+    path = tmp_path / "rig.toml"
+    path.write_text(text.replace(*replace), encoding="utf-8")
+    code = zcam.rig.cli.main(["config", "check", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert re.search(keys, err), err
+    away = text.replace("gap_at_stage_zero_mm = 2.0", "gap_at_stage_zero_mm = 12.0")
+    path.write_text(away.replace("gap_per_stage_mm = 1.0", "gap_per_stage_mm = -1.0"))
+    assert zcam.rig.cli.main(["config", "check", str(path)]) == 0, capsys.readouterr().err
 
 
 def test_config_check_refuses_a_plan_whose_approach_comes_too_close(

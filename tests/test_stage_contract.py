@@ -134,8 +134,8 @@ BENCHES = {
         placement_mm=1e-9,
         stoppable={"max_speed_mm_s": 1.0},
     ),
-    # connect sends 1-5 (deviceid, version, warnings, maxspeed, accel), home 6-8 (home, one
-    # poll, warnings), each instant move three (get pos, move abs, one poll).
+    # connect sends 1-5 (deviceid, version, warnings, maxspeed, accel), home 6-9 (home, one
+    # poll, warnings, get pos), each instant move three (get pos, move abs, one poll).
     "zaber": Bench(
         name="zaber",
         settings=ZABER_SETTINGS,
@@ -147,8 +147,8 @@ BENCHES = {
         machine_mm=lambda reading_mm: reading_mm,
         firmware=f"Zaber device {ZABER_DEVICE.device_id} firmware {ZABER_DEVICE.firmware_version}",
         unhomed=(StageRejected, "not homed"),
-        first_move=10,
-        dropped=(10, "no reply", f"move abs {FIVE_MM_STEPS}", f"/1 1 move abs {FIVE_MM_STEPS}"),
+        first_move=11,
+        dropped=(11, "no reply", f"move abs {FIVE_MM_STEPS}", f"/1 1 move abs {FIVE_MM_STEPS}"),
         corrupted="A01 1 OK BUSY -- 0",  # `@01 1 OK BUSY -- 0`: accepted, moving, no warning
         stall="fault FS: stalled and stopped",
         time_scale=1e-6,

@@ -113,7 +113,14 @@ def test_the_commanded_whole_step_is_used_when_the_read_back_agrees():
     assert grbl.stage_mm(7.1234, 7.126) == (7.126, "readback")  # two steps off: not there
     assert StageSteps().stage_mm(7.1234, 7.124) == (7.124, "readback")  # steps unknown
     zaber_profile = validate_profile(
-        {"stage": {"kind": "zaber", "soft_limits_mm": [4.0, 11.0], "microsteps_per_mm": 20997.375}}
+        {
+            "geometry": {"gap_at_stage_zero_mm": 2.0},
+            "stage": {
+                "kind": "zaber",
+                "soft_limits_mm": [4.0, 11.0],
+                "microsteps_per_mm": 20997.375,
+            },
+        }
     )
     zaber = StageSteps.from_settings(zaber_profile.stage)
     target = 6.123456

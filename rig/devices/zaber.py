@@ -26,7 +26,9 @@ every `poll_interval_s`) until the axis is IDLE, then the read-back must be with
 then the settle time passes. The poll deadline comes from the move's trapezoidal profile
 (`rig.timing`, with the device's own maxspeed and accel when it reports them) plus a margin.
 
-Safety. Soft limits are checked before any byte is sent. `WR` (no reference position) means
+Safety. Soft limits are checked before any byte is sent. `home` travels toward smaller readings
+to the home sensor and must end reading 0 (`home_reading_mm`), else it is an alarm and the stage
+stays unhomed. `WR` (no reference position) means
 the stage is not homed: absolute moves are refused until `home()`, unless the profile sets
 `allow_unhomed`. `WR` appearing after the stage was homed means the device reset and lost its
 position: moves are refused until `home()`. A fault flag (`F…`) during motion is an alarm.
@@ -57,6 +59,7 @@ log = logging.getLogger(__name__)
 MIN_FIRMWARE = 6.0
 NO_WARNING = "--"
 NOT_HOMED = "WR"
+HOME_DIRECTION = -1  # `home` seeks the home sensor at the low end of the travel, then reads 0
 SPEED_UNITS_PER_STEP_S = 1.6384
 ACCEL_UNITS_PER_STEP_S2 = 1.6384 / 10000
 
@@ -299,7 +302,7 @@ class ZaberStageDriver:
 
     def home(self) -> None:
         """Home the axis and wait for it; clears `WR` and a reset condition."""
-        check_homing_move(self.name, "home", self.settings)
+        check_homing_move(self.name, "home", self.settings, direction=HOME_DIRECTION)
         self._refuse_while_stopping("home")
         self.homed = False
         self._request("home")
@@ -313,6 +316,14 @@ class ZaberStageDriver:
         self._read_warnings()
         if NOT_HOMED in self.warnings:
             raise StageAlarm(self.name, "home", "WR", "homing ended without a reference position")
+        reading_mm = self.position()
+        if abs(reading_mm - self.settings.home_reading_mm) > self.settings.position_tolerance_mm:
+            raise StageAlarm(
+                self.name,
+                "home",
+                detail=f"homing ended at reading {reading_mm:.4f} mm, not at the home reading "
+                f"{self.settings.home_reading_mm} mm: check the device's limit.home settings",
+            )
         self.homed = True
         self._position_lost = False
 
