@@ -14,6 +14,9 @@ plane), so a circle never marks a point the panel cannot show.
 - comparison.png (a sweep's folder): the three projections of every volume of the sweep, one
   row each, all on one intensity scale (the largest value of any of them).
 
+Their layouts are fixed in inches (`MARGINS_IN`, the colourbar in the right margin): matplotlib's
+constrained layout measured every tick label before drawing, which took two thirds of the time
+of the figures (1.6 s of a volume's 2.1 s at the paper's size, 3.3 s of a sweep's comparison).
 matplotlib is imported only when a figure is drawn, and never changes the caller's backend.
 """
 
@@ -38,6 +41,9 @@ _VIEWS = {
     "yz": (2, 1, 0),
 }
 _NAMES = ("z", "y", "x")
+MARGINS_IN = (0.75, 1.15, 0.6, 0.8)
+"""Left, right (the colourbar's room), bottom and top (the title's) margins of every figure."""
+COLOURBAR_LABEL = "density t (a.u.)"
 
 
 def _edges(values: np.ndarray) -> tuple[float, float]:
@@ -87,6 +93,43 @@ def _panel(
     return shown
 
 
+def _grid(figure: Any, rows: int, columns: int, *, wspace: float, hspace: float) -> Any:
+    """A rows × columns GridSpec inside `MARGINS_IN`; spaces as fractions of a panel's size."""
+    width, height = figure.get_size_inches()
+    left, right, bottom, top = MARGINS_IN
+    return figure.add_gridspec(
+        rows,
+        columns,
+        left=left / width,
+        right=1 - right / width,
+        bottom=bottom / height,
+        top=1 - top / height,
+        wspace=wspace,
+        hspace=hspace,
+    )
+
+
+def _colourbar(figure: Any, shown: Any, share: float) -> None:
+    """The colourbar in the right margin, `share` of the panels' height, centred on them."""
+    width, height = figure.get_size_inches()
+    _, _, bottom, top = MARGINS_IN
+    panels = 1 - (bottom + top) / height
+    axis = figure.add_axes(
+        (
+            (width - 0.85) / width,
+            bottom / height + panels * (1 - share) / 2,
+            0.15 / width,
+            panels * share,
+        )
+    )
+    figure.colorbar(shown, cax=axis, label=COLOURBAR_LABEL)
+
+
+def _title(figure: Any, title: str) -> None:
+    """The figure's title, a fixed distance below its top edge (inside `MARGINS_IN`)."""
+    figure.suptitle(title, y=1 - 0.15 / figure.get_size_inches()[1], va="top")
+
+
 def _scale(volume: np.ndarray, vmax: float | None) -> float:
     peak = float(np.max(volume)) if volume.size else 0.0
     return vmax if vmax is not None else (peak if peak > 0 else 1.0)
@@ -129,14 +172,15 @@ def write_projections(
     from matplotlib.figure import Figure
 
     scale = _scale(volume, vmax)
-    figure = Figure(figsize=(15, 4.8), layout="constrained")
-    axes = figure.subplots(1, 3)
-    for axis, view in zip(axes, _VIEWS, strict=True):
+    figure = Figure(figsize=(15, 4.8))
+    grid = _grid(figure, 1, 3, wspace=0.25, hspace=0.0)
+    for k, view in enumerate(_VIEWS):
+        axis = figure.add_subplot(grid[0, k])
         collapsed = _VIEWS[view][0]
         shown = _panel(axis, volume.max(axis=collapsed), axes_mm, view, scale, truth_mm)
         axis.set_title(f"maximum over {_NAMES[collapsed]}")
-    figure.colorbar(shown, ax=list(axes), label="density t (a.u.)", shrink=0.9)
-    figure.suptitle(title)
+    _colourbar(figure, shown, 0.9)
+    _title(figure, title)
     figure.savefig(path, dpi=110)
 
 
@@ -156,8 +200,8 @@ def write_slices(
     scale = _scale(volume, vmax)
     peak, slabs = slice_positions(volume, depths)
     rows = 1 + -(-len(slabs) // GALLERY_COLUMNS)
-    figure = Figure(figsize=(3.0 * GALLERY_COLUMNS, 3.0 * rows), layout="constrained")
-    grid = figure.add_gridspec(rows, GALLERY_COLUMNS)
+    figure = Figure(figsize=(3.0 * GALLERY_COLUMNS, 3.0 * rows))
+    grid = _grid(figure, rows, GALLERY_COLUMNS, wspace=0.3, hspace=0.45)
     for k, view in enumerate(_VIEWS):
         axis = figure.add_subplot(grid[0, 2 * k : 2 * k + 2])
         sliced = _VIEWS[view][0]
@@ -179,8 +223,8 @@ def write_slices(
             else f"z = {near_mm:.2f} mm"
         )
         axis.set_title(label, fontsize=9)
-    figure.colorbar(shown, ax=figure.axes, label="density t (a.u.)", shrink=0.6)
-    figure.suptitle(title)
+    _colourbar(figure, shown, 0.6)
+    _title(figure, title)
     figure.savefig(path, dpi=90)
 
 
@@ -199,14 +243,15 @@ def comparison_figure(rows: list[ComparisonRow]) -> Any:
 
     scale = max((float(image.max()) for _, images, _ in rows for image in images), default=0.0)
     scale = scale if scale > 0 else 1.0
-    figure = Figure(figsize=(15, 0.6 + 3.4 * len(rows)), layout="constrained")
-    grid = figure.subplots(len(rows), 3, squeeze=False)
-    for axes, (title, images, axes_mm) in zip(grid, rows, strict=True):
-        for axis, view, image in zip(axes, _VIEWS, images, strict=True):
+    figure = Figure(figsize=(15, 0.6 + 3.4 * len(rows)))
+    grid = _grid(figure, len(rows), 3, wspace=0.25, hspace=0.35)
+    for row, (title, images, axes_mm) in enumerate(rows):
+        for k, (view, image) in enumerate(zip(_VIEWS, images, strict=True)):
+            axis = figure.add_subplot(grid[row, k])
             shown = _panel(axis, image, axes_mm, view, scale, None)
             axis.set_title(f"{title}: maximum over {_NAMES[_VIEWS[view][0]]}", fontsize=9)
-    figure.colorbar(shown, ax=grid.ravel().tolist(), label="density t (a.u.)", shrink=0.6)
-    figure.suptitle("one intensity scale across the sweep")
+    _colourbar(figure, shown, 0.6)
+    _title(figure, "one intensity scale across the sweep")
     return figure
 
 
