@@ -14,6 +14,7 @@ import json
 import os
 import signal
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -224,6 +225,51 @@ def test_local_cluster_workers_keep_glibcs_allocator_and_one_blas_thread(cluster
     seen = client.run(lambda: [os.environ.get(name) for name in names])
     assert len(seen) == 2
     assert all(values == [None, "1", "1"] for values in seen.values()), seen
+
+
+@pytest.mark.slow
+def test_local_cluster_workers_are_quiet_and_import_zcam_as_they_start(cluster):
+    """Each worker runs with `QUIET_CLUSTER`'s settings (no sampling profiler, slower ticks and
+    monitors) and has imported the task's modules, matplotlib's figure included, before it
+    ran any task (this test runs first on the module's cluster)."""
+    import dask
+
+    _, client = cluster
+    client.wait_for_workers(2)
+
+    def state(dask_worker):
+        import sys
+
+        return {
+            "settings": {key: dask.config.get(key) for key in sweep.QUIET_CLUSTER},
+            "preloads": [preload.name for preload in dask_worker.preloads],
+            "imported": [name in sys.modules for name in (sweep.PRELOAD, "matplotlib.figure")],
+        }
+
+    for worker in client.run(state).values():
+        assert worker["settings"] == sweep.QUIET_CLUSTER
+        assert worker["preloads"] == [sweep.PRELOAD]
+        assert worker["imported"] == [True, True]
+
+
+def test_the_readmes_worker_configuration_is_the_local_clusters():
+    """The README's dask configuration for the workers of an existing cluster says what
+    `local_cluster` sets: QUIET_CLUSTER, and distributed's MALLOC_TRIM_THRESHOLD_ unset."""
+    yaml = pytest.importorskip("yaml")
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    block = readme.split("```yaml\n", 1)[1].split("```", 1)[0]
+    settings = yaml.safe_load(block)
+
+    def flat(tree, prefix=""):
+        for key, value in tree.items():
+            if isinstance(value, dict) and key != "pre-spawn-environ":
+                yield from flat(value, f"{prefix}{key}.")
+            else:
+                yield f"{prefix}{key}", value
+
+    found = dict(flat(settings))
+    assert found.pop("distributed.nanny.pre-spawn-environ") == {"MALLOC_TRIM_THRESHOLD_": None}
+    assert found == sweep.QUIET_CLUSTER
 
 
 @pytest.mark.slow

@@ -342,8 +342,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--scheduler",
         help="a sweep on the dask cluster at this address (tcp://host:8786) instead of a local "
-        "one; start its workers with MALLOC_TRIM_THRESHOLD_ unset (dask's default makes every "
-        "FISTA iteration about a third slower)",
+        "one; start its workers with one thread, --preload zcam.rig.workflows.sweep and the "
+        "README's dask configuration (dask's default MALLOC_TRIM_THRESHOLD_ makes every FISTA "
+        "iteration about a third slower)",
     )
     parser.add_argument(
         "--resume",

@@ -356,19 +356,49 @@ def _run_sequential(
     return [done[k] for k in range(len(specs))]
 
 
+QUIET_CLUSTER = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.worker.memory.monitor-interval": "500ms",
+}
+"""The dask settings of `local_cluster`: a sweep's tasks are long and busy every core, and
+distributed's defaults (a sampling profiler in every worker every 10 ms, event-loop ticks every
+20 ms, memory checks every 100 ms, system monitors every 500 ms) took about a tenth of a core
+per worker and as much again in the scheduler's process (measured on 2 idle workers: 1.9 s of
+CPU in 20 s; 0.4 s with these)."""
+
+PRELOAD = "zcam.rig.workflows.sweep"
+"""The module a worker imports as it starts (`dask_setup`), so that a worker's first task does
+not pay for zcam's, scipy's, zarr's and matplotlib's imports."""
+
+
+def dask_setup(worker: Any) -> None:
+    """Run by dask as a worker preloads this module: import what a task's writing needs
+    (matplotlib's figure and Agg canvas are imported only when a figure is drawn)."""
+    import matplotlib.backends.backend_agg
+    import matplotlib.figure  # noqa: F401
+
+
 def local_cluster(distributed: Any, workers: int) -> Any:
-    """A `LocalCluster` of `workers` processes with one thread each, whose workers start with
-    distributed's BLAS and OpenMP thread limits but glibc's own allocator settings: distributed
-    also sets MALLOC_TRIM_THRESHOLD_=65536, and setting it fixes glibc's mmap threshold at
-    128 kB, so every FFT temporary above that (a plane's transform) is mapped, faulted in and
-    unmapped again; at the paper's size that made each FISTA iteration 37 % slower."""
+    """A `LocalCluster` of `workers` processes with one thread each, with `QUIET_CLUSTER`'s
+    settings, each worker importing zcam as it starts (`PRELOAD`). Its workers start with
+    distributed's BLAS and OpenMP thread limits but glibc's own allocator settings:
+    distributed also sets MALLOC_TRIM_THRESHOLD_=65536, and setting it fixes glibc's mmap
+    threshold at 128 kB, so every FFT temporary above that (a plane's transform) is mapped,
+    faulted in and unmapped again; at the paper's size that made each FISTA iteration 37 %
+    slower."""
     import dask
 
     environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}))
     environ.pop("MALLOC_TRIM_THRESHOLD_", None)
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+    with dask.config.set({**QUIET_CLUSTER, "distributed.nanny.pre-spawn-environ": environ}):
         return distributed.LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0"
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=":0",
+            preload=[PRELOAD],
         )
 
 
