@@ -16,7 +16,8 @@ the sum of the tasks' own times on the cluster, and the per-task overhead:
 (wall × workers − Σ task time) / tasks, the
 time a worker spends on a task outside `execute` (scheduling, transfer, start-up), spread over
 the tasks (a task's time is `TaskResult.task_s`, from opening the run to the written volume).
-The cluster's start-up is timed separately and not counted in its wall time.
+The cluster's start-up (with its workers' imports, `PRELOAD`) is timed separately and not
+counted in its wall time, as the one-core child's imports are not counted in its.
 Each phase starts with an empty kernel cache of its own (`fresh_cache`): without that, the
 first phase paid for the kernels and the eigenpairs of every later one. The machine's own
 ceiling, without dask: each run's 4 tasks in its own one-core child, both
