@@ -480,7 +480,10 @@ def test_reconstruct_warns_about_saturated_frames(tmp_path):
     calibration = ideal_calibration(
         run.readback_mm, run.gaps_mm, profile.sensor.pixel_pitch_mm, SHAPE
     )
-    with pytest.warns(UserWarning, match=r"frames have saturated pixels.*frame 1"):
+    with (
+        pytest.warns(UserWarning, match=r"frames have saturated pixels.*frame 1"),
+        pytest.warns(UserWarning, match=r"has no dark frames.*plan\.n_dark"),
+    ):
         zcam.reconstruct(run, calibration, solver="tikhonov", iterations=1, progress=False)
 
 
