@@ -17,13 +17,12 @@ import argparse
 import os
 import sys
 import tempfile
-import time
-from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 from printing import print_figures
+from timing import best_time_s
 
 from zcam.rig.storage import volume_figures
 
@@ -41,16 +40,6 @@ def paper_volume() -> tuple[np.ndarray, volume_figures.AxesMm]:
         np.linspace(-6.5, 6.5, SHAPE[2]),
     )
     return volume, axes_mm
-
-
-def best_of(repeats: int, draw: Callable[[], None]) -> float:
-    draw()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        draw()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def bound(path: Path, size_in: tuple[float, float], dpi: int, image: np.ndarray) -> None:
@@ -94,8 +83,8 @@ def main(argv: list[str] | None = None) -> int:
             ),
         }
         for name, (draw, (size_in, dpi)) in drawings.items():
-            seconds = best_of(args.repeats, draw)
-            floor = best_of(args.repeats, partial(bound, folder / "b.png", size_in, dpi, image))
+            seconds = best_time_s(draw, args.repeats)
+            floor = best_time_s(partial(bound, folder / "b.png", size_in, dpi, image), args.repeats)
             figures[f"{name}_s"] = seconds
             figures[f"{name}_bound_s"] = floor
             figures[f"{name}_over_bound"] = seconds / floor

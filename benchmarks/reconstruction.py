@@ -26,22 +26,13 @@ from pathlib import Path
 import numpy as np
 import scipy.fft
 from printing import print_figures
+from timing import best_time_s
 
 from zcam.recon.grids import MeasurementGrid, SceneGrid
 from zcam.recon.kernel import kernel
 from zcam.recon.masks import mask_from_name
 from zcam.recon.operator import ConvolutionOperator
 from zcam.recon.solvers import fista
-
-
-def best_time_s(action, repeats: int) -> float:
-    action()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        action()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main(argv: list[str] | None = None) -> int:
