@@ -14,7 +14,8 @@ Where the tasks run:
   threads of a task set to cores // workers so that the transforms never oversubscribe the
   cores, and glibc's allocator left as it is (`local_cluster`); or, with
   `scheduler="tcp://host:8786"`, an existing cluster, where each task uses one FFT thread per
-  worker thread (its workers should leave MALLOC_TRIM_THRESHOLD_ unset, see `local_cluster`).
+  worker thread (its workers should run with `local_cluster`'s settings: the README's dask
+  configuration and `--preload zcam.rig.workflows.sweep`).
   The client sends each worker only the task's description (paths and options): the worker
   opens the run and reads its frames from the run's Zarr itself, and returns the small
   summary; the volume goes straight to DIR. A worker keeps its operators
