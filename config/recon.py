@@ -1,12 +1,14 @@
 """Settings for reconstruction: the scene's depth range, the solver and its regularization.
 
-`lambda_rel` is relative to the data (recon.solvers states the convention): for FISTA-L1 and TV,
+`solver` names a solver of recon's registry (`recon.registry`, which checks the name: config
+does not import recon); the default is `sparsa`, non-negative L1. `lambda_rel` is relative to
+the data (recon.solvers states the convention): for the L1 and TV solvers,
 λ = lambda_rel · ‖Aᵀi‖∞ with A normalized to ‖A‖ = 1; for Tikhonov, λ = lambda_rel · ‖A‖². So
 one value works across exposures and operator scalings. Left unset, it is the solver's default
-(`DEFAULT_LAMBDA_REL`), measured on the paper's Fig. 5 experiment: FISTA localizes every point
-from 0.1× to 3× its 0.003 (tests/test_paper_fig5.py); Tikhonov does at 0.003 too; TV at 0.003
-blurs the balls laterally by up to 1.4 voxels and localizes them at 3e-4 and 3e-5, so its
-default is 3e-4.
+(its registry entry), measured on the paper's Fig. 5 experiment: L1 localizes every point from
+0.1× to 3× its 0.003 (tests/test_paper_fig5.py); Tikhonov does at 0.003 too; TV at 0.003 blurs
+the balls laterally by up to 1.4 voxels and localizes them at 3e-4 and 3e-5, so its default is
+3e-4. `"auto"` chooses λ from the data (`recon.regularization_choice`).
 
 `iterations` is a budget; `tol` stops sooner, when the objective changes by at most `tol`
 relative over an iteration (recon.solvers), 0 to always run the budget. `bin` averages n × n
@@ -19,14 +21,25 @@ cost).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import model_validator
+from pydantic import Field, model_validator
 
-from zcam.config.base import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Settings
+from zcam.config.base import (
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    Settings,
+    Text,
+)
 
-DEFAULT_LAMBDA_REL = {"fista": 0.003, "tikhonov": 0.003, "tv": 0.0003}
+DEFAULT_SOLVER = "sparsa"
 DEFAULT_TOL = 0.0
+AUTO = "auto"
+SolverName = Annotated[Text, Field(pattern=r"^[a-z][a-z0-9_-]*$")]
+"""A registry name: lower-case letters, digits, `-` and `_` (recon.registry checks it exists)."""
+LambdaRel = PositiveFloat | Literal["auto"]
 
 
 class ReconSettings(Settings):
@@ -34,21 +47,13 @@ class ReconSettings(Settings):
 
     depth_near_mm: PositiveFloat = 5.0
     depth_far_mm: PositiveFloat = 10.0
-    solver: Literal["tikhonov", "fista", "tv"] = "fista"
-    lambda_rel: PositiveFloat | None = None
+    solver: SolverName = DEFAULT_SOLVER
+    lambda_rel: LambdaRel | None = None
     iterations: PositiveInt = 50
     tol: NonNegativeFloat = DEFAULT_TOL
     bin: PositiveInt = 1
     roi: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = None
     scene_margin: Literal["auto"] | NonNegativeInt = "auto"
-
-    def lambda_for(self, solver: str | None = None) -> float:
-        """The profile's `lambda_rel`, or the default of `solver` (the profile's solver if None)."""
-        return (
-            self.lambda_rel
-            if self.lambda_rel is not None
-            else DEFAULT_LAMBDA_REL[solver or self.solver]
-        )
 
     @model_validator(mode="after")
     def _depth_range(self) -> ReconSettings:

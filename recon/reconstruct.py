@@ -53,9 +53,10 @@ from zcam.recon.operator import (
     fft_shape,
     lanczos_basis_size,
 )
+from zcam.recon.registry import solver_spec
 from zcam.recon.resample import SensorWindow, largest_inside_grid, resample_stack
 from zcam.recon.sensor_model import PixelFootprint, sensor_exact_operator
-from zcam.recon.solvers import DEFLATED_RANK, SOLVERS, SolverResult
+from zcam.recon.solvers import DEFLATED_RANK, SolverResult
 
 
 class ModelPath(StrEnum):
@@ -91,6 +92,15 @@ class Problem:
     model: ModelPath
     planes: list[int]
     timings_s: dict[str, float] = field(default_factory=dict)
+    plan: ProblemPlan | None = None
+    footprint: PixelFootprint | None = None
+
+    def data_of(self, frames: np.ndarray, geometry: StackGeometry) -> np.ndarray:
+        """What this problem makes of `frames` (the sensor model's masked frames, or the
+        resampled planes): the same linear map as its data, for frames of noise, say."""
+        if self.plan is None:
+            raise InputError("Problem.data_of: the problem was not built from a plan")
+        return problem_data(frames, geometry, self.plan, self.footprint)
 
 
 @dataclass
@@ -410,19 +420,37 @@ def problem_from_plan(
         operator, footprint = cache.model(mask, plan, geometry, workers)
     timings["kernel_s"] = time.perf_counter() - start
     start = time.perf_counter()
-    if footprint is not None:
-        data = footprint.mask_frames(frames[plan.planes])
-    else:
-        resampled, _ = resample_stack(
-            frames, geometry.gaps_mm, geometry.pixel_pitch_mm, plan.measurement, geometry.drift_px
-        )
-        data = (
-            resampled
-            if plan.grid_planes is None
-            else np.ascontiguousarray(resampled[plan.grid_planes])
-        )
+    data = problem_data(frames, geometry, plan, footprint)
     timings["data_s"] = time.perf_counter() - start
-    return Problem(operator, data, plan.measurement, plan.scene, plan.model, plan.planes, timings)
+    return Problem(
+        operator,
+        data,
+        plan.measurement,
+        plan.scene,
+        plan.model,
+        plan.planes,
+        timings,
+        plan,
+        footprint,
+    )
+
+
+def problem_data(
+    frames: np.ndarray,
+    geometry: StackGeometry,
+    plan: ProblemPlan,
+    footprint: PixelFootprint | None,
+) -> np.ndarray:
+    """The solver's data from the frames: masked by the pixel footprint (sensor model), or
+    resampled onto the measurement grid (and its planes for a subset)."""
+    if footprint is not None:
+        return footprint.mask_frames(frames[plan.planes])
+    resampled, _ = resample_stack(
+        frames, geometry.gaps_mm, geometry.pixel_pitch_mm, plan.measurement, geometry.drift_px
+    )
+    if plan.grid_planes is None:
+        return resampled
+    return np.ascontiguousarray(resampled[plan.grid_planes])
 
 
 def _grid_planes(grid: MeasurementGrid, gaps_mm: np.ndarray) -> list[int]:
@@ -436,21 +464,28 @@ def _grid_planes(grid: MeasurementGrid, gaps_mm: np.ndarray) -> list[int]:
 def solve_problem(
     problem: Problem,
     *,
-    solver: str = "fista",
-    lambda_rel: float = 0.01,
+    solver: str = "sparsa",
+    lambda_rel: float = 0.003,
     iterations: int = 50,
     progress: bool | None = None,
     tol: float = 0.0,
     rank: int | None = None,
+    **options: object,
 ) -> Solution:
-    """Run a solver (`tikhonov`, `fista`, `tv`) on an assembled problem; `rank`: FISTA's
-    deflated step (default `recon.solvers.DEFLATED_RANK`)."""
-    if solver not in SOLVERS:
-        raise InputError(f"solver: expected one of {', '.join(SOLVERS)}, got {solver!r}")
+    """Run a registered solver (`recon.registry`) on an assembled problem; `rank`: the
+    eigenpairs of a solver that takes them (default `recon.solvers.DEFLATED_RANK`), ignored by
+    the others; `options`: the solver's own (its spec lists them)."""
+    spec = solver_spec(solver)
     if iterations < 1:
         raise InputError(f"iterations: expected ≥ 1, got {iterations}")
-    options = {"rank": rank} if solver == "fista" and rank is not None else {}
-    result = SOLVERS[solver](
+    if problem.model.value not in spec.models:
+        raise InputError(
+            f"solver {solver}: solves the {' or '.join(spec.models)} model, got {problem.model.value}"
+        )
+    if spec.eigenpairs and rank is not None:
+        options = {"rank": rank, **options}
+    spec.check_options(options)
+    result = spec.solve(
         problem.operator,
         problem.data,
         lambda_rel=lambda_rel,
@@ -493,16 +528,6 @@ def psf_mask(
 
 FLOAT_BYTES = 4
 COMPLEX_BYTES = 8
-# Float32 volumes (scene-shaped, data-shaped) each solver holds while it iterates: its iterates
-# and work arrays, the top eigenvector cached on the operator (TV, Tikhonov), one transient
-# (|t| for the L1 penalty) and the copy of the result. FISTA's deflated step adds its k
-# eigenvectors and, transiently, up to k/2 more (`DeflatedMetric._support_gram`).
-SOLVER_BUFFERS = {"fista": (7, 5), "tv": (20, 5), "tikhonov": (8, 4)}
-# Normal-operator evaluations of the eigenvalue setup: the power iteration for λ₁ (5 or 6 at
-# the paper's size, to 1e-4), or for FISTA's deflated step Lanczos with its start (measured:
-# 17 at rank 8 at the paper's size; about 17 at rank 2 for 512 × 640 binned frames from a
-# random start, ARPACK restarting more with fewer vectors).
-EIGENVALUE_PAIRS = {"fista": 17, "tv": 6, "tikhonov": 6}
 # Planes (for x and y) and rows (for z) of the FFT size that `MachineRates.measure` transforms.
 RATE_PLANES = 8
 RATE_ROWS = 16
@@ -529,7 +554,7 @@ class ResourceEstimate:
     scene_shape: tuple[int, int, int]
     data_shape: tuple[int, int, int]
     deflation_rank: int = 0
-    """FISTA's deflated rank (`deflation_rank`), 0 for the other solvers."""
+    """The deflated rank of a solver that takes eigenpairs (`deflation_rank`), else 0."""
 
     def describe(self) -> str:
         """One line: memory, time, and the sizes they follow from."""
@@ -673,10 +698,11 @@ def lanczos_volumes(rank: int) -> int:
     return lanczos_basis_size(rank) + 3 + 1 + 2 + (rank + 1) + rank
 
 
-def deflation_rank(plan: ProblemPlan, solver_buffers: int = SOLVER_BUFFERS["fista"][0]) -> int:
-    """FISTA's deflated rank for `plan`: `DEFLATED_RANK`, less where the eigen solve's arrays
-    would outgrow what the iterations hold anyway (the two complex arrays at L and the
-    solver's volumes), so that it never raises the peak; at least 1."""
+def deflation_rank(plan: ProblemPlan, solver_buffers: int) -> int:
+    """The deflated rank for `plan` (FISTA's step, SpaRSA's metric): `DEFLATED_RANK`, less where
+    the eigen solve's arrays would outgrow what the iterations hold anyway (the two complex
+    arrays at L and the solver's `solver_buffers` volumes), so that it never raises the peak;
+    at least 1."""
     lz, ly, lx = plan.fft_shape
     budget = (
         2 * lz * ly * (lx // 2 + 1) * COMPLEX_BYTES
@@ -698,6 +724,7 @@ def estimate_resources(
     baseline_bytes: int = 0,
     load_bytes: int = 0,
     separable_mask: bool = True,
+    lambda_path: bool = False,
 ) -> ResourceEstimate:
     """Peak memory and time of reconstructing `plan` with `solver` for `iterations`.
 
@@ -705,12 +732,15 @@ def estimate_resources(
     (`load_bytes`, what the caller holds while reading and binning the stack), building (the
     frames, the kernel and, while it lives, the spectrum and work array at L), and solving (the
     frames, the data, the operator's two complex arrays at L and its buffers, the solver's
-    volumes). Time is the kernel build plus the eigenvalue setup and `iterations` iterations,
-    each a forward and an adjoint (their FFT flops at the rate measured at this L) and the
-    elementwise passes; the estimate is for the machine as loaded when `rates` was measured.
+    arrays as its registry entry declares them, `SolverSpec.memory`, with the eigenvectors of
+    the deflated rank for a solver that takes eigenpairs). Time is the kernel build plus the
+    solver's setup and `iterations` iterations, in forward+adjoint pairs as its entry counts
+    them (`setup_pairs`, `iteration_pairs`), a pair being its FFT flops at the rate measured at
+    this L and the elementwise passes; the estimate is for the machine as loaded when `rates`
+    was measured. `lambda_path`: λ is chosen from the data (`recon.regularization_choice`),
+    which holds the path's previous solution beside the solver's arrays (pass its iterations).
     """
-    if solver not in SOLVER_BUFFERS:
-        raise InputError(f"solver: expected one of {', '.join(SOLVER_BUFFERS)}, got {solver!r}")
+    spec = solver_spec(solver)
     fft = plan.fft_shape
     lz, ly, lx = fft
     scene_n = math.prod(plan.scene.shape)
@@ -723,9 +753,10 @@ def estimate_resources(
     operator_extra = measurement_n * FLOAT_BYTES if plan.model == ModelPath.SENSOR else 0
     if plan.grid_planes is not None:
         operator_extra += 2 * measurement_n * FLOAT_BYTES
-    scene_buffers, data_buffers = SOLVER_BUFFERS[solver]
-    rank = deflation_rank(plan) if solver == "fista" else 0
-    scene_buffers += rank + math.ceil(rank / 2)
+    memory = spec.memory
+    rank = deflation_rank(plan, memory.scene) if spec.eigenpairs else 0
+    scene_buffers = memory.scene + rank + math.ceil(rank / 2) + int(lambda_path)
+    grid_bytes = memory.fft_real * lz * ly * lx * FLOAT_BYTES + memory.spectrum * spectrum_bytes
     frames_bytes = frames_n * FLOAT_BYTES
     data_bytes = data_n * FLOAT_BYTES
     phases = {
@@ -737,7 +768,8 @@ def estimate_resources(
         + plane_bytes
         + operator_extra
         + data_bytes  # the power iteration's buffer, kept on the operator
-        + (scene_buffers * scene_n + data_buffers * data_n) * FLOAT_BYTES
+        + (scene_buffers * scene_n + memory.data * data_n) * FLOAT_BYTES
+        + int(grid_bytes)
         + data_n,  # the finiteness check's boolean mask
     }
     if rank:
@@ -753,15 +785,16 @@ def estimate_resources(
         convolution_flops(fft, plan.scene.shape, plan.measurement.shape)
     ) + rates.seconds(convolution_flops(fft, plan.measurement.shape, plan.scene.shape))
     elementwise_bytes = ELEMENTWISE_PASSES * (scene_n + data_n) * FLOAT_BYTES
-    iteration_s = pair_s + elementwise_bytes / rates.bytes_per_s
+    pair_s += elementwise_bytes / rates.bytes_per_s
     if plan.model == ModelPath.SENSOR:
         # P and Pᵀ: per frame, the rows' footprints over the grid's columns, then the columns'.
         rows, cols = plan.frame_shape
         grid_cols = plan.measurement.shape[2]
         flops = 2 * 2 * FOOTPRINT_ROW_ENTRIES * rows * (grid_cols + cols) * len(plan.planes)
-        iteration_s += flops / rates.sparse_flops_per_s
+        pair_s += flops / rates.sparse_flops_per_s
+    iteration_s = spec.iteration_pairs * pair_s
     kernel_s = kernel_n * KERNEL_S_PER_VOXEL["separable" if separable_mask else "general"]
-    time_s = kernel_s + (iterations + EIGENVALUE_PAIRS[solver]) * iteration_s
+    time_s = kernel_s + iterations * iteration_s + spec.setup_pairs * pair_s
     return ResourceEstimate(
         peak_bytes=int(baseline_bytes + max(phases.values())),
         phases_bytes=phases,

@@ -59,16 +59,17 @@ import math
 import sys
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 from tqdm import tqdm
 
 from zcam.config.errors import InputError
-from zcam.config.recon import ReconSettings
 from zcam.recon.operator import DTYPE, LinearOperator, checked, single_threaded_blas
 
 LIPSCHITZ_MARGIN = 1.01
@@ -130,6 +131,67 @@ class SolverResult:
 
 
 Callback = Callable[[int, IterationState], Any]
+
+
+SolverFunction = Callable[..., SolverResult]
+"""A solver's entry point, as `fista`: (op, data, *, lambda_rel, max_iterations, tol, callback,
+progress, and the keyword options its spec lists) → SolverResult."""
+
+
+@dataclass(frozen=True)
+class SolverMemory:
+    """What a solver holds while it iterates, as a count of arrays of each shape, beyond the
+    operator (its spectrum and work array at L, its buffers) and the data; the estimate's
+    model (`recon.reconstruct.estimate_resources`)."""
+
+    scene: int
+    """Float32 arrays of the scene's shape."""
+    data: int
+    """Float32 arrays of the data's shape."""
+    fft_real: int = 0
+    """Float32 arrays of the FFT size L (a variable on the circular grid)."""
+    spectrum: float = 0.0
+    """Complex64 arrays of the kernel spectrum's shape, L_z × L_y × (L_x/2 + 1) (a float32 one
+    of that shape counts one half)."""
+
+
+@dataclass(frozen=True)
+class SolverSpec:
+    """Everything zcam needs to know about one solver (`recon.registry` holds them).
+
+    `solve` is called with the operator, the data, `lambda_rel`, `max_iterations`, `tol`,
+    `callback`, `progress` and any of `options` (their defaults); `default_lambda_rel` is the λ
+    a profile that names none gets; `memory`, `setup_pairs` (forward+adjoint pairs before the
+    first iteration) and `iteration_pairs` (pairs' worth of time per iteration) make the
+    estimate; `eigenpairs` says the solver takes `rank` and holds that many eigenvectors of
+    AᵀA (`recon.reconstruct.deflation_rank` picks it); `models` the model paths it can solve
+    (`recon.reconstruct.ModelPath` values); `warm_start` and `degrees_of_freedom` serve the
+    choice of λ (`recon.regularization_choice`).
+    """
+
+    name: str
+    solve: SolverFunction
+    summary: str
+    default_lambda_rel: float
+    memory: SolverMemory
+    setup_pairs: int
+    iteration_pairs: float = 1.0
+    eigenpairs: bool = False
+    models: tuple[str, ...] = ("resampled", "sensor")
+    options: Mapping[str, object] = field(default_factory=dict)
+    warm_start: bool = False
+    """Takes `initial`, a start (the λ path of `recon.regularization_choice` passes one)."""
+    degrees_of_freedom: Callable[[np.ndarray], float] | None = None
+    """The degrees of freedom of a solution, for GCV (None: the solver has no count)."""
+
+    def check_options(self, options: Mapping[str, object]) -> None:
+        """Refuse an option this solver does not take, in one line listing those it does."""
+        unknown = sorted(set(options) - set(self.options))
+        if unknown:
+            known = ", ".join(self.options) or "none"
+            raise InputError(
+                f"solver {self.name}: unknown option {', '.join(unknown)}; it takes {known}"
+            )
 
 
 class Method(ABC):
@@ -259,8 +321,14 @@ class ConjugateGradient(Method):
 
     name = "tikhonov"
 
-    def __init__(self, op: LinearOperator, data: np.ndarray, lambda_rel: float) -> None:
-        self.op, self.data = op, data
+    def __init__(
+        self,
+        op: LinearOperator,
+        data: np.ndarray,
+        lambda_rel: float,
+        initial: np.ndarray | None = None,
+    ) -> None:
+        self.op, self.data, self.initial = op, data, initial
         self.lambda_abs = lambda_rel * op.lipschitz()
         self.data_norm = _norm(data)
 
@@ -269,11 +337,18 @@ class ConjugateGradient(Method):
         self.x = np.zeros(op.input_shape, dtype=DTYPE)
         self.ax = np.zeros(op.output_shape, dtype=DTYPE)
         self.r = op.adjoint(self.data)
-        self.p = self.r.copy()
         self.q = np.empty(op.input_shape, dtype=DTYPE)
         self.ap = np.empty(op.output_shape, dtype=DTYPE)
         self.scratch = np.empty(op.input_shape, dtype=DTYPE)
         self.misfit = np.empty(op.output_shape, dtype=DTYPE)
+        if self.initial is not None:
+            self.x[...] = self.initial
+            op.forward(self.x, out=self.ax)
+            op.adjoint(self.ax, out=self.q)
+            np.multiply(self.x, self.lambda_abs, out=self.scratch)
+            self.q += self.scratch
+            self.r -= self.q
+        self.p = self.r.copy()
         self.rr = float(np.vdot(self.r, self.r))
 
     @property
@@ -343,6 +418,19 @@ class ScalarMetric:
     def grow(self) -> None:
         self.lipschitz *= BACKTRACK_FACTOR
 
+    @property
+    def scale(self) -> float:
+        """The multiple of the identity in H (here all of it)."""
+        return self.lipschitz
+
+    def set_scale(self, scale: float) -> None:
+        self.lipschitz = scale
+
+    def curvature(self, step: np.ndarray, step_image_sq: float) -> float:
+        """‖A s‖²/‖s‖² for a step s with ‖A s‖² = `step_image_sq` (Barzilai–Borwein)."""
+        size = float(np.vdot(step, step))
+        return step_image_sq / size if size > 0 else self.lipschitz
+
     def proximal_step(
         self, y: np.ndarray, gradient: np.ndarray, weight: float, out: np.ndarray, _: np.ndarray
     ) -> None:
@@ -379,8 +467,29 @@ class DeflatedMetric:
         self.root = np.zeros(count)
 
     def grow(self) -> None:
-        self.a *= DEFLATED_GROWTH
-        self.b = np.maximum(self.top - self.a, 0.0)
+        self.set_scale(self.a * DEFLATED_GROWTH)
+
+    @property
+    def scale(self) -> float:
+        """a, the multiple of the identity in H."""
+        return self.a
+
+    def set_scale(self, scale: float) -> None:
+        """H = scale·I + V diag(max(1.01·λ_i − scale, 0)) Vᵀ."""
+        self.a = scale
+        self.b = np.maximum(self.top - scale, 0.0)
+
+    def curvature(self, step: np.ndarray, step_image_sq: float) -> float:
+        """The curvature of ½‖A t − i‖² along a step s off V, (‖A s‖² − Σ λ_i (v_iᵀs)²) /
+        (‖s‖² − Σ (v_iᵀs)²), with ‖A s‖² = `step_image_sq` (Barzilai–Borwein in this metric);
+        ‖A s‖²/‖s‖² when s lies (numerically) in the span of V."""
+        along = self._project(step)
+        size = float(np.vdot(step, step))
+        off_size = size - float(np.sum(along**2))
+        off_image = step_image_sq - float(np.sum(self.top / LIPSCHITZ_MARGIN * along**2))
+        if off_size > 1e-6 * size and off_image > 0:
+            return off_image / off_size
+        return step_image_sq / size if size > 0 else self.a
 
     def _project(self, values: np.ndarray) -> np.ndarray:
         return (self.vectors @ values.ravel()).astype(np.float64)
@@ -467,8 +576,9 @@ class Fista(Method):
         step: StepRule,
         restart: bool,
         rank: int = DEFLATED_RANK,
+        initial: np.ndarray | None = None,
     ) -> None:
-        self.op, self.data, self.name = op, data, name
+        self.op, self.data, self.name, self.initial = op, data, name, initial
         self.prox, self.penalty, self.step_rule, self.restart = prox, penalty, step, restart
         self.rank = rank
         self.lambda_rel = lambda_rel
@@ -490,6 +600,11 @@ class Fista(Method):
         self.ax_prev = np.zeros(op.output_shape, dtype=DTYPE)
         self.ay = np.zeros(op.output_shape, dtype=DTYPE)
         self.misfit = np.empty(op.output_shape, dtype=DTYPE)
+        if self.initial is not None:
+            np.maximum(self.initial, 0.0, out=self.x)
+            self.x_prev[...] = self.x
+            op.forward(self.x, out=self.ax)
+            self.ax_prev[...] = self.ax
         self.momentum = 1.0
         self.metric = deflated or self._scalar_metric()
 
@@ -509,7 +624,7 @@ class Fista(Method):
         if gradient_norm == 0.0:
             return ScalarMetric(1.0, self.prox)
         rayleigh = (_norm(self.misfit) / gradient_norm) ** 2
-        return ScalarMetric(max(rayleigh, np.finfo(np.float32).tiny), self.prox)
+        return ScalarMetric(float(max(rayleigh, np.finfo(np.float32).tiny)), self.prox)
 
     @property
     def volume(self) -> np.ndarray:
@@ -680,12 +795,14 @@ def tikhonov(
     lambda_rel: float = 1e-2,
     max_iterations: int = 100,
     tol: float = 1e-6,
+    initial: np.ndarray | None = None,
     callback: Callback | None = None,
     progress: bool | None = None,
 ) -> SolverResult:
-    """Tikhonov: CG on (AᵀA + λ_abs I) t = Aᵀ i, λ_abs = lambda_rel·‖A‖²."""
+    """Tikhonov: CG on (AᵀA + λ_abs I) t = Aᵀ i, λ_abs = lambda_rel·‖A‖², from `initial`
+    (default 0)."""
     data = _check_problem("tikhonov", op, data, lambda_rel)
-    method = ConjugateGradient(op, data, lambda_rel)
+    method = ConjugateGradient(op, data, lambda_rel, _initial("tikhonov", op, initial))
     return run(method, max_iterations=max_iterations, tol=tol, callback=callback, progress=progress)
 
 
@@ -699,11 +816,13 @@ def fista(
     step: StepRule | str = StepRule.DEFLATED,
     rank: int = DEFLATED_RANK,
     restart: bool = False,
+    initial: np.ndarray | None = None,
     callback: Callback | None = None,
     progress: bool | None = None,
 ) -> SolverResult:
     """Non-negative L1 by FISTA, λ_abs = lambda_rel·‖Aᵀ i‖∞ (see the module docstring);
-    `rank`: the deflated step's k (0 makes it the `lipschitz` step)."""
+    `rank`: the deflated step's k (0 makes it the `lipschitz` step); `initial`: a start
+    (clipped to t ≥ 0; default 0)."""
     data = _check_problem("fista", op, data, lambda_rel)
     method = Fista(
         op,
@@ -715,8 +834,13 @@ def fista(
         step=_step_rule(step, allowed=tuple(StepRule)),
         restart=restart,
         rank=rank,
+        initial=_initial("fista", op, initial),
     )
     return run(method, max_iterations=max_iterations, tol=tol, callback=callback, progress=progress)
+
+
+def _initial(where: str, op: LinearOperator, initial: np.ndarray | None) -> np.ndarray | None:
+    return None if initial is None else checked(where, "initial", initial, op.input_shape)
 
 
 def _step_rule(step: StepRule | str, allowed: tuple[StepRule, ...]) -> StepRule:
@@ -735,10 +859,12 @@ def total_variation(
     inner_iterations: int = 10,
     step: StepRule | str = StepRule.LIPSCHITZ,
     restart: bool = False,
+    initial: np.ndarray | None = None,
     callback: Callback | None = None,
     progress: bool | None = None,
 ) -> SolverResult:
-    """Non-negative 3D TV by FISTA with an FGP prox, λ_abs = lambda_rel·‖Aᵀ i‖∞."""
+    """Non-negative 3D TV by FISTA with an FGP prox, λ_abs = lambda_rel·‖Aᵀ i‖∞, from
+    `initial` (clipped to t ≥ 0; default 0)."""
     data = _check_problem("total_variation", op, data, lambda_rel)
     rule = _step_rule(step, allowed=(StepRule.LIPSCHITZ, StepRule.BACKTRACKING))
     prox = TotalVariationProx(op.input_shape, inner_iterations)
@@ -751,18 +877,99 @@ def total_variation(
         penalty=prox.penalty,
         step=rule,
         restart=restart,
+        initial=_initial("total_variation", op, initial),
     )
     return run(method, max_iterations=max_iterations, tol=tol, callback=callback, progress=progress)
 
 
-SOLVERS = {"tikhonov": tikhonov, "fista": fista, "tv": total_variation}
+def nonzeros(volume: np.ndarray) -> float:
+    """The degrees of freedom of a non-negative L1 solution: its non-zeros (Zou, Hastie and
+    Tibshirani 2007)."""
+    return float(np.count_nonzero(volume))
 
 
-def solve(
-    op: LinearOperator, data: np.ndarray, settings: ReconSettings, **options: Any
-) -> SolverResult:
-    """Run the solver a profile's recon block names, with its lambda_rel and iterations."""
-    solver = SOLVERS[settings.solver]
-    return solver(
-        op, data, lambda_rel=settings.lambda_for(), max_iterations=settings.iterations, **options
+PIECE_RTOL = 1e-4
+
+
+def constant_pieces(volume: np.ndarray) -> float:
+    """The degrees of freedom of a non-negative TV solution: its constant pieces off zero
+    (Tibshirani and Taylor 2011), face neighbours within `PIECE_RTOL`·max joined."""
+    positive = volume > 0
+    count = int(np.count_nonzero(positive))
+    if count == 0:
+        return 0.0
+    index = np.full(volume.shape, -1, dtype=np.int64)
+    index[positive] = np.arange(count)
+    tolerance = PIECE_RTOL * float(volume.max())
+    rows, cols = [], []
+    for axis in range(volume.ndim):
+        ahead = [slice(None)] * volume.ndim
+        behind = [slice(None)] * volume.ndim
+        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+        first, second = index[tuple(behind)], index[tuple(ahead)]
+        joined = (
+            (first >= 0)
+            & (second >= 0)
+            & (np.abs(volume[tuple(ahead)] - volume[tuple(behind)]) <= tolerance)
+        )
+        rows.append(first[joined])
+        cols.append(second[joined])
+    edges = np.concatenate(rows), np.concatenate(cols)
+    graph = scipy.sparse.coo_matrix(
+        (np.ones(edges[0].size, dtype=np.int8), edges), shape=(count, count)
     )
+    pieces, _ = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    return float(pieces)
+
+
+# The registry's entries (`recon.registry`). Memory: the float32 volumes each solver holds while
+# it iterates, beyond the operator and the data: its iterates and work arrays, the top
+# eigenvector cached on the operator (TV, Tikhonov), one transient (|t| for the L1 penalty) and
+# the copy of the result; FISTA's deflated step adds its k eigenvectors and, transiently, up to
+# k/2 more (`DeflatedMetric._support_gram`), which the estimate adds for `eigenpairs`. Setup: the
+# power iteration for λ₁ (5 or 6 normal evaluations at the paper's size, to 1e-4), or Lanczos
+# with its start for the deflated step (17 at rank 8 at the paper's size).
+
+TIKHONOV = SolverSpec(
+    name="tikhonov",
+    solve=tikhonov,
+    summary="Tikhonov (½‖t‖²) by conjugate gradients, no constraint",
+    default_lambda_rel=0.003,
+    memory=SolverMemory(scene=8, data=4),
+    setup_pairs=6,
+    options={"initial": None},
+    warm_start=True,
+)
+FISTA = SolverSpec(
+    name="fista",
+    solve=fista,
+    summary="non-negative L1 by FISTA, deflated step",
+    default_lambda_rel=0.003,
+    memory=SolverMemory(scene=7, data=5),
+    setup_pairs=17,
+    eigenpairs=True,
+    options={
+        "step": StepRule.DEFLATED.value,
+        "rank": DEFLATED_RANK,
+        "restart": False,
+        "initial": None,
+    },
+    warm_start=True,
+    degrees_of_freedom=nonzeros,
+)
+TOTAL_VARIATION = SolverSpec(
+    name="tv",
+    solve=total_variation,
+    summary="non-negative 3D total variation by FISTA with an FGP prox",
+    default_lambda_rel=0.0003,
+    memory=SolverMemory(scene=20, data=5),
+    setup_pairs=6,
+    options={
+        "step": StepRule.LIPSCHITZ.value,
+        "inner_iterations": 10,
+        "restart": False,
+        "initial": None,
+    },
+    warm_start=True,
+    degrees_of_freedom=constant_pieces,
+)

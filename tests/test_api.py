@@ -167,7 +167,7 @@ def test_open_volume_names_a_folder_that_is_not_one(tmp_path):
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"solver": "admm"}, "solver: expected one of tikhonov, fista, tv"),
+        ({"solver": "nosuch"}, "solver: expected one of tikhonov, fista, tv, sparsa, admm"),
         ({"iterations": 0}, "iterations: expected ≥ 1"),
         ({"lambda_rel": float("nan")}, "lambda_rel: expected a finite value > 0"),
         ({"model": "exact"}, "model: expected one of"),

@@ -15,13 +15,13 @@ from zcam.recon.grids import MeasurementGrid, SceneGrid
 from zcam.recon.kernel import kernel
 from zcam.recon.masks import mask_from_name
 from zcam.recon.operator import ConvolutionOperator, LinearOperator
+from zcam.recon.registry import solve
 from zcam.recon.solvers import (
     StopReason,
     TotalVariationProx,
     _gradient,
     _gradient_adjoint,
     fista,
-    solve,
     tikhonov,
     total_variation,
 )

@@ -1,12 +1,12 @@
 """`zcam reconstruct RUN [RUN …] --calibration C --out DIR`: runs and a calibration to 3D volumes.
 
     zcam reconstruct RUN --calibration calibration.json --out VOLUME
-        [--solver tikhonov|fista|tv] [--lambda X] [--iters N] [--tol T]
+        [--solver NAME] [--lambda X|auto] [--iters N] [--tol T]
         [--planes all|farthest|i,j,k] [--depth-range-mm A B] [--model sensor|resampled]
         [--kernel mask|psf] [--bin N] [--roi X Y W H] [--scene-margin auto|N]
         [--overwrite] [--dry-run] [--json]
     zcam reconstruct RUN [RUN …] --calibration C --out DIR --lambda-rel 0.001,0.003,0.01
-        [--solver fista,tikhonov] [--model sensor,resampled] [--scheduler tcp://host:8786]
+        [--solver sparsa,tikhonov] [--model sensor,resampled] [--scheduler tcp://host:8786]
         [--resume]
 
 The frames' true gaps and drifts come from the calibration, evaluated at each frame's stage
@@ -53,13 +53,28 @@ SCENE_MARGIN_HELP = (
 )
 
 
-def _floats(option: str, text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise InputError(f"{option}: expected numbers separated by commas, got {text!r}") from None
-    if not values or not all(v > 0 and v != float("inf") for v in values):
-        raise InputError(f"{option}: expected a finite value > 0 (or a comma list), got {text!r}")
+def _lambdas(option: str, text: str) -> list[float | str]:
+    """Numbers > 0 or `auto`, separated by commas."""
+    values: list[float | str] = []
+    for item in (v.strip() for v in text.split(",") if v.strip()):
+        if item == "auto":
+            values.append(item)
+            continue
+        try:
+            value = float(item)
+        except ValueError:
+            raise InputError(
+                f"{option}: expected numbers separated by commas (or auto), got {text!r}"
+            ) from None
+        if not 0 < value < float("inf"):
+            raise InputError(
+                f"{option}: expected a finite value > 0 (or a comma list, or auto), got {text!r}"
+            )
+        values.append(value)
+    if not values:
+        raise InputError(
+            f"{option}: expected a finite value > 0 (or a comma list, or auto), got {text!r}"
+        )
     return values
 
 
@@ -137,10 +152,12 @@ def check_paths(args: argparse.Namespace) -> None:
 
 def _settings(args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every (solver, λ, model) the options name, as reconstruct keywords."""
-    lambdas: list[float | None] = (
-        [None] if args.lambda_rel is None else list(_floats("--lambda", args.lambda_rel))
+    from zcam.recon.registry import solver_names
+
+    lambdas: list[float | str | None] = (
+        [None] if args.lambda_rel is None else list(_lambdas("--lambda", args.lambda_rel))
     )
-    solvers = _names("--solver", args.solver, ("tikhonov", "fista", "tv"))
+    solvers = _names("--solver", args.solver, solver_names())
     models = _names("--model", args.model, ("sensor", "resampled"))
     return [
         {"solver": solver, "lambda_rel": lam, "model": model or "sensor"}
@@ -275,15 +292,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--solver",
-        help="tikhonov, fista or tv, or a comma list for a sweep (default: recon.solver)",
+        help="a registered solver (an unknown name lists them; the README says which suits which "
+        "scene), or a comma list for a sweep (default: recon.solver, sparsa: non-negative L1)",
     )
     parser.add_argument(
         "--lambda",
         "--lambda-rel",
         dest="lambda_rel",
-        help="regularization relative to the data (‖Aᵀi‖∞ with ‖A‖ = 1; ‖A‖² for Tikhonov), or a "
-        "comma list for a sweep; default: recon.lambda_rel, else 0.003 (fista, tikhonov) or 3e-4 "
-        "(tv)",
+        help="regularization relative to the data (‖Aᵀi‖∞ with ‖A‖ = 1; ‖A‖² for Tikhonov), auto "
+        "(chosen from the data: the discrepancy principle where the run knows its noise, else "
+        "GCV), or a comma list for a sweep; default: recon.lambda_rel, else the solver's (0.003 "
+        "for L1 and Tikhonov, 3e-4 for TV)",
     )
     parser.add_argument("--iters", type=int, help="iteration budget (default: recon.iterations)")
     parser.add_argument(

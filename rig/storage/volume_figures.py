@@ -13,6 +13,9 @@ plane), so a circle never marks a point the panel cannot show.
   and titled with the slab's depth range, so every object shows in one panel of the gallery.
 - comparison.png (a sweep's folder): the three projections of every volume of the sweep, one
   row each, all on one intensity scale (the largest value of any of them).
+- lambda.png (a volume whose λ was chosen, `lambda_rel = "auto"`): the curve the rule chose
+  from, on log axes: the misfit ‖A t − i‖² along the λ path with the discrepancy target, or
+  GCV, and the chosen λ (`recon.regularization_choice`).
 
 Their layouts are fixed in inches (`MARGINS_IN`, the colourbar in the right margin): matplotlib's
 constrained layout measured every tick label before drawing, which took two thirds of the time
@@ -258,3 +261,27 @@ def comparison_figure(rows: list[ComparisonRow]) -> Any:
 def write_comparison(path: Path, rows: list[ComparisonRow]) -> None:
     """`comparison_figure(rows)` as a PNG."""
     comparison_figure(rows).savefig(path, dpi=90)
+
+
+def write_lambda_choice(path: Path, choice: dict[str, Any], title: str) -> None:
+    """The λ rule's curve (a summary's `lambda_choice`) as a PNG: misfit and target, or GCV."""
+    from matplotlib.figure import Figure
+
+    curve = choice["curve"]
+    lambdas = curve["lambda_rel"]
+    figure = Figure(figsize=(6.4, 4.4))
+    axis = figure.add_subplot(_grid(figure, 1, 1, wspace=0.0, hspace=0.0)[0, 0])
+    if choice["rule"] == "gcv":
+        axis.loglog(lambdas, curve["gcv"], "o-", label="GCV = m·ρ/(m − df)²")
+        axis.set_ylabel("GCV")
+    else:
+        axis.loglog(lambdas, curve["residual_sq"], "o-", label="misfit ρ = ‖A t − i‖²")
+        axis.axhline(choice["target_sq"], color="C1", ls="--", label="target τ²δ²")
+        if choice.get("noise_energy"):
+            axis.axhline(choice["noise_energy"], color="C2", ls=":", label="noise energy")
+        axis.set_ylabel("misfit ρ")
+    axis.axvline(choice["lambda_rel"], color="C3", label=f"chosen λ_rel {choice['lambda_rel']:.3g}")
+    axis.set_xlabel("λ_rel")
+    axis.legend(fontsize=8)
+    _title(figure, f"{title}: λ by {choice['rule']}")
+    figure.savefig(path, dpi=90)

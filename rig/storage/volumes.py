@@ -6,6 +6,7 @@
         cartesian           (z, y, x) float32: density t on a Cartesian grid in mm
       projections.png       maximum-intensity projections (xy, xz, yz) of `cartesian`, mm axes
       slices.png            orthogonal slices through the brightest voxel and a depth gallery
+      lambda.png            the λ rule's curve, when λ was chosen from the data (auto)
       summary.json          solver, iterations, objective history, timings, grids
 
 Each array's attributes give its axes with names, units, offsets and pitches (`axes`), and the
@@ -33,7 +34,12 @@ import zarr
 from zcam.config.errors import InputError
 from zcam.recon.grids import Axis, SceneGrid
 from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
-from zcam.rig.storage.volume_figures import AxesMm, write_projections, write_slices
+from zcam.rig.storage.volume_figures import (
+    AxesMm,
+    write_lambda_choice,
+    write_projections,
+    write_slices,
+)
 
 SUMMARY_SCHEMA_VERSION = 1
 
@@ -222,6 +228,8 @@ def write_volume_folder(
         title = summary.get("title", "reconstruction")
         for path, write in (("projections.png", write_projections), ("slices.png", write_slices)):
             write(staging / path, cartesian, axes_mm, title, truth_mm=truth_mm, vmax=vmax)
+        if "lambda_choice" in summary:
+            write_lambda_choice(staging / "lambda.png", summary["lambda_choice"], title)
         payload = {
             "schema": "zcam.reconstruction",
             "schema_version": SUMMARY_SCHEMA_VERSION,

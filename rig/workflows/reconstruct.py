@@ -45,6 +45,7 @@ import numpy as np
 
 from zcam.calib.record import Calibration
 from zcam.config.errors import InputError
+from zcam.config.recon import AUTO
 from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
 from zcam.recon.masks import Mask, mask_from_settings
@@ -64,8 +65,11 @@ from zcam.recon.reconstruct import (
     solve_problem,
     window_geometry,
 )
+from zcam.recon.registry import solver_spec
+from zcam.recon.regularization_choice import choose_lambda, iterations_budget, noise_energy
 from zcam.recon.resample import SensorWindow
 from zcam.recon.scene import cartesian_axes, to_cartesian
+from zcam.recon.solvers import SolverSpec
 from zcam.rig.storage.runs import Run, open_run
 from zcam.rig.storage.volumes import Reconstruction
 from zcam.rig.workflows.calibrate import RunSource, as_run, warn_saturated
@@ -74,7 +78,6 @@ log = logging.getLogger(__name__)
 
 PITCH_RTOL = 1e-6
 KERNELS = ("mask", "psf")
-SOLVER_NAMES = ("tikhonov", "fista", "tv")
 
 
 def run_frames(run: Run) -> np.ndarray:
@@ -165,7 +168,7 @@ def kernel_mask(
 def check_options(
     *,
     solver: str | None,
-    lambda_rel: float | None,
+    lambda_rel: float | str | None,
     iterations: int | None,
     model: str,
     kernel: str,
@@ -176,12 +179,16 @@ def check_options(
     scene_margin: SceneMargin | None = None,
 ) -> None:
     """Refuse out-of-range reconstruction options before any work, naming the option."""
-    if solver is not None and solver not in SOLVER_NAMES:
-        raise InputError(f"solver: expected one of {', '.join(SOLVER_NAMES)}, got {solver!r}")
+    if solver is not None:
+        solver_spec(solver)
     if iterations is not None and iterations < 1:
         raise InputError(f"iterations: expected ≥ 1, got {iterations}")
-    if lambda_rel is not None and not (math.isfinite(lambda_rel) and lambda_rel > 0):
-        raise InputError(f"lambda_rel: expected a finite value > 0, got {lambda_rel}")
+    if (
+        lambda_rel is not None
+        and lambda_rel != AUTO
+        and (isinstance(lambda_rel, str) or not (math.isfinite(lambda_rel) and lambda_rel > 0))
+    ):
+        raise InputError(f"lambda_rel: expected a finite value > 0 or auto, got {lambda_rel!r}")
     if model not in {m.value for m in ModelPath}:
         raise InputError(
             f"model: expected one of {', '.join(m.value for m in ModelPath)}, got {model!r}"
@@ -229,7 +236,8 @@ class ReconstructionSetup:
     calibration: Calibration
     calibration_path: Path | None
     solver: str
-    lambda_rel: float
+    lambda_rel: float | str
+    """A value, or "auto" (chosen from the data as the reconstruction runs)."""
     iterations: int
     tol: float
     model: str
@@ -298,15 +306,16 @@ def _roi(values: Sequence[int] | None) -> tuple[int, int, int, int] | None:
     return x, y, width, height
 
 
-def _load_bytes(run: Run, window: SensorWindow) -> int:
+def _load_bytes(run: Run, window: SensorWindow, noise: bool = False) -> int:
     """What `run_frames` and the window hold at once: the stored stack, its float32 copy and
-    the binned copy (or the darks being averaged)."""
+    the binned copy (or the darks being averaged); with `noise` (λ chosen from the data), the
+    frames' noise variance and a draw of it too."""
     n_frames = len(run.frame_entries)
     shape = frame_shape(run)
     pixels = n_frames * math.prod(shape)
     stored = pixels * np.dtype(run.frames.dtype).itemsize
     binned = 0 if window.is_identity else n_frames * math.prod(window.shape(shape)) * 4
-    return pixels * 4 + max(stored, binned)
+    return pixels * 4 * (3 if noise else 1) + max(stored, binned)
 
 
 @functools.cache
@@ -321,7 +330,7 @@ def prepare(
     calibration: Calibration | str | Path,
     *,
     solver: str | None = None,
-    lambda_rel: float | None = None,
+    lambda_rel: float | str | None = None,
     iterations: int | None = None,
     tol: float | None = None,
     model: str = ModelPath.SENSOR.value,
@@ -352,7 +361,13 @@ def prepare(
     calibration, calibration_path = as_calibration(calibration)
     settings = run.profile.recon
     near, far = depth_range_mm or (settings.depth_near_mm, settings.depth_far_mm)
-    solver = solver or settings.solver
+    spec = _solver(solver, run)
+    if model not in spec.models:
+        raise InputError(
+            f"solver {spec.name}: solves the {' or '.join(spec.models)} model only, got model "
+            f"{model} (--model {spec.models[0]})"
+        )
+    solver = spec.name
     window = SensorWindow(
         binning or settings.bin, _roi(roi_px if roi_px is not None else settings.roi)
     )
@@ -373,21 +388,26 @@ def prepare(
         off_axis=window.roi_px is not None,
     )
     iterations = iterations or settings.iterations
+    chosen_lambda = next(
+        lam for lam in (lambda_rel, settings.lambda_rel, spec.default_lambda_rel) if lam
+    )
+    auto = chosen_lambda == AUTO
     estimate = estimate_resources(
         plan,
         solver=solver,
-        iterations=iterations,
+        iterations=iterations_budget(iterations) if auto else iterations,
         rates=_rates(plan.fft_shape),
         baseline_bytes=resident_bytes(),
-        load_bytes=_load_bytes(run, window),
+        load_bytes=_load_bytes(run, window, auto),
         separable_mask=separable_terms(mask) is not None,
+        lambda_path=auto,
     )
     return ReconstructionSetup(
         run=run,
         calibration=calibration,
         calibration_path=calibration_path,
         solver=solver,
-        lambda_rel=lambda_rel if lambda_rel is not None else settings.lambda_for(solver),
+        lambda_rel=chosen_lambda,
         iterations=iterations,
         tol=tol if tol is not None else settings.tol,
         model=model,
@@ -400,6 +420,16 @@ def prepare(
         plan=plan,
         estimate=estimate,
     )
+
+
+def _solver(name: str | None, run: Run) -> SolverSpec:
+    """The registry entry of `name`, or of the run profile's `recon.solver`."""
+    if name is not None:
+        return solver_spec(name)
+    try:
+        return solver_spec(run.profile.recon.solver)
+    except InputError as exc:
+        raise InputError(f"{run.path}: recon.{exc}") from None
 
 
 MAX_SUGGESTED_BIN = 16
@@ -441,8 +471,9 @@ def check_memory(setup: ReconstructionSetup, available_bytes: int | None = None)
             iterations=setup.iterations,
             rates=_rates(trial_plan.fft_shape),
             baseline_bytes=needed - max(setup.estimate.phases_bytes.values()),
-            load_bytes=_load_bytes(setup.run, window),
+            load_bytes=_load_bytes(setup.run, window, setup.lambda_rel == AUTO),
             separable_mask=separable_terms(setup.mask) is not None,
+            lambda_path=setup.lambda_rel == AUTO,
         )
         if estimate.peak_bytes <= free:
             advice = f"try --bin {factor}"
@@ -455,7 +486,7 @@ def reconstruct(
     calibration: Calibration | str | Path,
     *,
     solver: str | None = None,
-    lambda_rel: float | None = None,
+    lambda_rel: float | str | None = None,
     iterations: int | None = None,
     tol: float | None = None,
     model: str = ModelPath.SENSOR.value,
@@ -478,11 +509,17 @@ def reconstruct(
         A `Calibration` or its file (``calibration.json``); `Calibration.ideal`-style
         calibrations (exact gaps, no drift) work too.
     solver
-        ``"fista"`` (L1), ``"tikhonov"`` (CG) or ``"tv"`` (3D total variation). Default: the
-        run profile's ``recon.solver``.
+        A name of recon's solver registry (`zcam.recon.registry.solver_names()`): ``"sparsa"``
+        (non-negative L1, the fastest to its minimum), ``"fista"`` (L1), ``"tv"`` (3D total
+        variation), ``"tikhonov"`` (CG), ``"admm"``, ``"admm-tv"``, ``"admm-tikhonov"`` (ADMM,
+        resampled model). Default: the run profile's ``recon.solver``.
     lambda_rel
         Regularization relative to the data (λ_abs = λ_rel·‖Aᵀi‖∞ with ‖A‖ = 1; ·‖A‖² for
-        Tikhonov). Default: ``recon.lambda_rel``, else 0.003 (fista, tikhonov) or 3e-4 (tv).
+        Tikhonov), or ``"auto"``: chosen from the data, by the discrepancy principle where the
+        run knows its noise (the simulated camera's model, or two or more dark frames), else by
+        GCV (`zcam.recon.regularization_choice`; the summary's ``lambda_choice`` and lambda.png
+        show the curve). Default: ``recon.lambda_rel``, else the solver's (0.003 for L1 and
+        Tikhonov, 3e-4 for TV).
     iterations
         The solver's iteration budget. Default: ``recon.iterations``.
     tol
@@ -550,6 +587,40 @@ def load_frames(setup: ReconstructionSetup) -> np.ndarray:
     return setup.window.apply(run_frames(setup.run))
 
 
+QUANTIZATION_VARIANCE_ADU2 = 1.0 / 12.0
+
+
+def frame_noise(run: Run, frames: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """The per-pixel noise variance (ADU²) of the run's dark-subtracted full `frames`, and where
+    it came from; None where the run does not know it.
+
+    The simulated camera's model (the profile's `sim.noise` and camera gain g·adu_per_e ADU per
+    electron): read noise (g·read_noise_e)², quantization 1/12, shot noise g·signal, and the
+    mean dark's own noise (read and quantization over n_dark). Otherwise two or more dark
+    frames: their per-pixel variance (read noise and quantization, mean over the sensor), times
+    1 + 1/n_dark; without a gain the shot noise is not known and not counted."""
+    darks = run.completed("dark")
+    n_dark = 0 if darks is None else len(darks)
+    profile = run.profile
+    if profile.camera.kind == "sim" and profile.sim is not None:
+        noise = profile.sim.noise
+        full_scale = 2**profile.sensor.bit_depth - 1
+        adu_per_e = noise.adu_per_e or (full_scale - noise.dark_offset_adu) / noise.full_well_e
+        gain = profile.camera.gain * adu_per_e
+        floor = (gain * noise.read_noise_e) ** 2 if noise.read_noise else 0.0
+        floor += QUANTIZATION_VARIANCE_ADU2
+        floor *= 1.0 + (1.0 / n_dark if n_dark else 0.0)
+        variance = np.full(frames.shape, floor, dtype=np.float32)
+        if noise.shot_noise:
+            variance += gain * np.maximum(frames, 0.0)
+        return variance, "camera model (sim.noise, camera gain): read, quantization and shot noise"
+    if darks is not None and n_dark >= 2:
+        read = float(darks.astype(np.float32).var(axis=0, ddof=1).mean(dtype=np.float64))
+        variance = np.full(frames.shape, read * (1.0 + 1.0 / n_dark), dtype=np.float32)
+        return variance, f"{n_dark} dark frames: read noise (shot noise unknown without a gain)"
+    return None, "unknown: no camera model and fewer than two dark frames"
+
+
 def execute(
     setup: ReconstructionSetup,
     *,
@@ -561,7 +632,11 @@ def execute(
     and geometry (a sweep's worker keeps one), `workers` FFT threads (default: every core)."""
     start = time.perf_counter()
     run, plan = setup.run, setup.plan
-    frames = load_frames(setup)
+    auto = setup.lambda_rel == AUTO
+    raw = run_frames(run)
+    frames = setup.window.apply(raw)
+    variance, noise_source = frame_noise(run, raw) if auto else (None, "")
+    del raw
     near, far = setup.depth_range_mm
     log.info(
         "%d frames of %d×%d (bin %d), %s model, %s kernel, depths %g–%g mm",
@@ -584,17 +659,45 @@ def execute(
         len(problem.planes),
         plan.n_frames,
     )
-    solution = solve_problem(
-        problem,
-        solver=setup.solver,
-        lambda_rel=setup.lambda_rel,
-        iterations=setup.iterations,
-        tol=setup.tol,
-        progress=None if progress else False,
-        rank=setup.estimate.deflation_rank or None,
-    )
-    result, scene, timings = solution.result, problem.scene, problem.timings_s
-    del problem, solution
+    rank = setup.estimate.deflation_rank or None
+    choice: dict[str, Any] | None = None
+    if auto:
+        spec = solver_spec(setup.solver)
+        energy = None
+        if variance is not None:
+            data_of, window, geometry = problem.data_of, setup.window, setup.geometry
+            energy = noise_energy(variance, lambda noise: data_of(window.apply(noise), geometry))
+        del variance
+        choice_start = time.perf_counter()
+        chosen, result = choose_lambda(
+            spec,
+            problem.operator,
+            problem.data,
+            iterations=setup.iterations,
+            noise=energy,
+            tol=setup.tol,
+            options={"rank": rank} if spec.eigenpairs and rank else {},
+        )
+        lambda_rel = chosen.lambda_rel
+        choice = {
+            **chosen.to_dict(),
+            "noise_source": noise_source,
+            "path_s": time.perf_counter() - choice_start - result.elapsed_s,
+        }
+        log.info("λ_rel %.3g by %s (%s)", lambda_rel, chosen.rule, noise_source)
+    else:
+        lambda_rel = float(setup.lambda_rel)
+        result = solve_problem(
+            problem,
+            solver=setup.solver,
+            lambda_rel=lambda_rel,
+            iterations=setup.iterations,
+            tol=setup.tol,
+            progress=None if progress else False,
+            rank=rank,
+        ).result
+    scene, timings = problem.scene, problem.timings_s
+    del problem
     log.info(
         "%s: %d iterations in %.1f s (%s)",
         setup.solver,
@@ -604,11 +707,12 @@ def execute(
     )
     cartesian, axes_mm = cartesian_volume(result.volume, scene)
     summary = {
-        "title": f"{run.path.name}: {setup.solver}, λ_rel {setup.lambda_rel:g}, {setup.model} model",
+        "title": f"{run.path.name}: {setup.solver}, λ_rel {lambda_rel:.3g}"
+        f"{' (auto)' if auto else ''}, {setup.model} model",
         "run": str(run.path),
         "calibration": str(setup.calibration_path) if setup.calibration_path else None,
         "solver": setup.solver,
-        "lambda_rel": setup.lambda_rel,
+        "lambda_rel": lambda_rel,
         "lambda_abs": result.lambda_abs,
         "iterations": result.iterations,
         "tol": setup.tol,
@@ -625,6 +729,7 @@ def execute(
         "scene_shape": list(scene.shape),
         "estimate": setup.estimate.to_dict(),
         "history": result.history,
+        **({"lambda_choice": choice} if choice is not None else {}),
         "timings_s": {
             **timings,
             "solver_s": result.elapsed_s,

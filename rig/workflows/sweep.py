@@ -94,9 +94,10 @@ class SweepOutcome:
     index: dict[str, Any]
 
 
-def setting_name(solver: str, lambda_rel: float, model: str) -> str:
-    """The folder name of a setting: `fista-lambda0.003-sensor`."""
-    return f"{solver}-lambda{lambda_rel:g}-{model}"
+def setting_name(solver: str, lambda_rel: float | str, model: str) -> str:
+    """The folder name of a setting: `fista-lambda0.003-sensor` (`-lambdaauto-` for auto)."""
+    value = lambda_rel if isinstance(lambda_rel, str) else f"{lambda_rel:g}"
+    return f"{solver}-lambda{value}-{model}"
 
 
 def _dask() -> Any | None:
