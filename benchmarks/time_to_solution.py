@@ -1,32 +1,41 @@
-"""Time to solution on the Fig. 5 stack (issue 14, part 2). Prints figures; gates nothing.
+"""Time to solution on the Fig. 5 stack against the true minimum (issues 14 and 28). Prints
+figures; gates nothing.
 
-    .venv/bin/python benchmarks/time_to_solution.py [--reference-iterations 2000]
-        [--model resampled|sensor] [--variants lipschitz,deflated,deflated+restart] [--json]
-        [--references PREVIOUS.json]
+    .venv/bin/python benchmarks/time_to_solution.py [--reference-iterations 400]
+        [--budget 1500] [--variants sparsa,fista,fista-rank16,fista-plain,admm]
+        [--tv-variants admm-tv,tv] [--tv-budget 1000] [--tv-reference-iterations 800]
+        [--no-warm-starts] [--json]
 
 The independent fixture's mseq-2-8 stack (../shared/fixtures/fig5/mseq-2-8.npz, 64 × 114 ×
-171, its noise added with a seeded RNG) is reconstructed on the scene of the measurement
-(64 × 114 × 171, no margin), λ_rel 0.003 (the default). The reference objective is the lower
-of plain FISTA (step 1/L, L = 1.01·λ₁) and the deflated step (rank 8) after
-`--reference-iterations`.
-For each variant: the iterations and the wall time (setup — eigenvalues — included) until the
-objective is within 1e-3 (relative) of each reference — plain FISTA's 2000-iteration objective,
-and the best of the 2000-iteration runs — and how many times fewer iterations than plain FISTA
-that is (where plain never gets there, against the 2000 it ran). With `--references`, the
-reference objectives come from an earlier run's output and only the deflated step is timed (to
-plain FISTA's 2000-iteration objective). Whether every ball is within 1 voxel laterally and 2
-axially (`recon.evaluate.locate_points`, as tests/test_paper_fig5.py checks) when the deflated
-step reaches each reference, and after 50 iterations (both). Then the plain figure: 50 FISTA iterations, with the 1-minute
-load average beside it. All of that runs cold: the kernel cache (`$ZCAM_CACHE_DIR`) is a fresh
-folder with a cap of 0, so no run finds the eigenpairs of another. Last, `deflated_warm`: the
-same time to 1e-3 when the eigenpairs of the operator are in the disk cache (as for the next
-run of a time series, or a sweep's next λ), after one run that put them there.
+171, its noise added with a seeded RNG) is reconstructed on the resampled model and the scene
+of the measurement (64 × 114 × 171, no margin; FFT size L 128 × 240 × 360), λ_rel 0.003 for
+L1 and 3e-4 for TV (the defaults).
+
+The reference is the minimum: the lowest objective any run reaches, where the run that reaches
+it (SpaRSA for L1, the first of `--tv-variants` for TV) is run for `--reference-iterations`
+(`--tv-reference-iterations`), then for twice as many, and so on until doubling lowers its
+objective by less than 1e-5 relative (at most three doublings for L1, one for TV, whose
+iterations cost more; `converged` says whether it got there). For
+each variant: the iterations and the wall time until its objective is within 1e-3 (relative)
+of that minimum (setup, eigenvalues included; every run cold: the kernel cache is a fresh
+folder with a cap of 0), each also as a count of forward+adjoint pairs, the pair timed in the
+same run (best of 5, before the variants; the same figure after them shows how the machine's
+load moved meanwhile). A variant that does not get there within `--budget` iterations says so.
+Variants: `sparsa` (the default: Barzilai–Borwein steps in the rank-8 deflated metric),
+`sparsa-rank16`, `fista` (the deflated step, rank 8), `fista-rank16`, `fista-plain` (step 1/L),
+`admm` (L1); for TV `admm-tv` and `tv` (FISTA with the FGP prox).
+
+Warm starts across a sweep's λ values (`--no-warm-starts` skips them): λ_rel 0.006, 0.003 and
+0.0015 solved one after another by SpaRSA, each from zero and each from the previous λ's
+solution, with the pairs to within 1e-3 of that λ's own minimum (a long run at each λ).
+Whether every ball is within 1 voxel laterally and 2 axially (`recon.evaluate.locate_points`,
+as tests/test_paper_fig5.py checks) at the default's first iterate within 1e-3 of the minimum.
+The 1-minute load average is printed before and after.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -39,79 +48,166 @@ from printing import print_figures
 from zcam.recon.evaluate import locate_points
 from zcam.recon.masks import Mask
 from zcam.recon.reconstruct import ModelPath, StackGeometry, build_problem
-from zcam.recon.solvers import Fista, l1_norm, prox_nonnegative_l1, run
+from zcam.recon.registry import solver_spec
 
 FIXTURE = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "fig5"
-LAMBDA_REL = 0.003
-RANK = 8
+LAMBDA_REL = {"l1": 0.003, "tv": 0.0003}
 TARGET = 1e-3
+DOUBLING_RTOL = 1e-5
+MAX_DOUBLINGS = 3
+VARIANTS = {
+    "sparsa": ("sparsa", {"rank": 8}),
+    "sparsa-rank16": ("sparsa", {"rank": 16}),
+    "fista": ("fista", {"rank": 8}),
+    "fista-rank16": ("fista", {"rank": 16}),
+    "fista-plain": ("fista", {"step": "lipschitz"}),
+    "admm": ("admm", {}),
+    "admm-tv": ("admm-tv", {}),
+    "tv": ("tv", {}),
+}
+SWEEP_LAMBDAS = (0.006, 0.003, 0.0015)
 
 
-def problem(model: str):
-    fixture = dict(
-        np.load(Path(os.environ.get("ZCAM_FIXTURES", FIXTURE.parent)) / "fig5" / "mseq-2-8.npz")
-    )
+def problem():
+    folder = Path(os.environ.get("ZCAM_FIXTURES", FIXTURE.parent)) / "fig5"
+    fixture = dict(np.load(folder / "mseq-2-8.npz"))
     rng = np.random.default_rng(0)
     noise = rng.normal(0.0, float(fixture["noise_sigma"]), fixture["frames"].shape)
     frames = (fixture["frames"] + noise).astype(np.float32)
     mask = Mask(fixture["mask_cells"].astype(float), float(fixture["mask_pitch_mm"]), "mseq-2-8")
     geometry = StackGeometry.ideal(fixture["gaps_mm"], float(fixture["pixel_pitch_mm"]))
     built = build_problem(
-        frames, geometry, mask, depth_near_mm=5.0, depth_far_mm=10.0, model=ModelPath(model)
+        frames, geometry, mask, depth_near_mm=5.0, depth_far_mm=10.0, model=ModelPath.RESAMPLED
     )
     return built, fixture["sphere_centres_mm"]
 
 
-def solve(built, variant: str, iterations: int, callback=None):
-    """A fresh operator eigen-cache per run, so each variant pays for its own setup (and its
-    operator's fingerprint, as a new process would)."""
-    built.operator._lipschitz.clear()
-    built.operator._eigenpairs.clear()
-    built.operator._fingerprint = None
-    step, _, restart = variant.partition("+")
-    method = Fista(
-        built.operator,
-        built.data,
-        LAMBDA_REL,
-        name="fista",
-        prox=prox_nonnegative_l1,
-        penalty=l1_norm,
-        step=step,
-        restart=restart == "restart",
-        rank=RANK,
-    )
-    start = time.perf_counter()
+def pair_s(op, repeats: int = 5) -> float:
+    """The best of `repeats` forward+adjoint pairs."""
+    x = np.random.default_rng(0).random(op.input_shape).astype(np.float32)
+    image = np.empty(op.output_shape, dtype=np.float32)
+    back = np.empty(op.input_shape, dtype=np.float32)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        op.forward(x, out=image)
+        op.adjoint(image, out=back)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def cold(op) -> None:
+    """Forget the operator's eigenvalues and fingerprint, as a new process would."""
+    op._lipschitz.clear()
+    op._eigenpairs.clear()
+    op._fingerprint = None
+
+
+def solve(built, variant: str, penalty: str, iterations: int, level=None, **extra):
+    """Run a variant cold; stop at `level` if given. Returns (result, seconds per iteration
+    from the start)."""
+    name, options = VARIANTS[variant]
+    cold(built.operator)
     stamps: list[float] = []
+    start = time.perf_counter()
 
     def record(iteration, state):
         stamps.append(time.perf_counter() - start)
-        return callback(iteration, state) if callback else None
+        return level is not None and state.report.objective <= level
 
-    result = run(method, max_iterations=iterations, tol=0, callback=record, progress=False)
-    return result, stamps, method
+    result = solver_spec(name).solve(
+        built.operator,
+        built.data,
+        lambda_rel=extra.pop("lambda_rel", LAMBDA_REL[penalty]),
+        max_iterations=iterations,
+        tol=0.0,
+        callback=record,
+        progress=False,
+        **options,
+        **extra,
+    )
+    return result, stamps
 
 
-def balls(volume, scene, centres) -> dict[str, object]:
-    """Every ball within 1 voxel laterally and 2 axially, and the offsets (z̃, ỹ, x̃)."""
-    reports = locate_points(volume, scene, centres)
+def minimum(
+    built,
+    variants: list[str],
+    penalty: str,
+    iterations: int,
+    doublings: int = MAX_DOUBLINGS,
+    **extra,
+) -> dict:
+    """The lowest objective of `variants`, each doubled until doubling gains < 1e-5 (at most
+    `doublings` times; `converged` says whether it got there)."""
+    lowest, record = float("inf"), {}
+    for variant in variants:
+        count, previous, converged = iterations, None, False
+        for _ in range(doublings + 1):
+            result, _ = solve(built, variant, penalty, count, **extra)
+            value = min(result.history["objective"])
+            if previous is not None and (previous - value) <= DOUBLING_RTOL * value:
+                converged = True
+                break
+            previous, count = value, 2 * count
+        record[variant] = {"iterations": count, "objective": value, "converged": converged}
+        lowest = min(lowest, value)
+    return {"objective": lowest, "runs": record}
+
+
+def time_to(built, variant: str, penalty: str, level: float, budget: int, pair: float, **extra):
+    """Iterations, seconds and pairs to `level`, or how far the budget got."""
+    result, stamps = solve(built, variant, penalty, budget, level=level, **extra)
+    objective = np.array(result.history["objective"])
+    reached = np.nonzero(objective <= level)[0]
+    if not reached.size:
+        return {
+            "reached": False,
+            "iterations_run": budget,
+            "best_relative_excess": float(objective.min() / level * (1 + TARGET) - 1),
+            "pairs_run": stamps[-1] / pair,
+        }, result
+    iterations = int(reached[0]) + 1
+    seconds = stamps[iterations - 1]
     return {
-        "all_found": all(r.within(lateral_voxels=1, axial_voxels=2) for r in reports),
-        "offsets_voxels": [[round(o, 2) for o in r.offset_voxels] for r in reports],
-    }
+        "reached": True,
+        "iterations": iterations,
+        "seconds": seconds,
+        "setup_s": result.setup_s,
+        "pairs": seconds / pair,
+    }, result
+
+
+def balls(volume, scene, centres) -> bool:
+    reports = locate_points(volume, scene, centres)
+    return all(r.within(lateral_voxels=1, axial_voxels=2) for r in reports)
+
+
+def warm_starts(built, args, pair: float) -> dict[str, object]:
+    """Each λ of `SWEEP_LAMBDAS` to 1e-3 of its own minimum, cold and from the previous one."""
+    figures: dict[str, object] = {}
+    previous = None
+    for lam in SWEEP_LAMBDAS:
+        level = minimum(built, ["sparsa"], "l1", args.reference_iterations, lambda_rel=lam)
+        target = level["objective"] * (1 + TARGET)
+        cold_run, _ = time_to(built, "sparsa", "l1", target, args.budget, pair, lambda_rel=lam)
+        warm_run, result = time_to(
+            built, "sparsa", "l1", target, args.budget, pair, lambda_rel=lam, initial=previous
+        )
+        figures[f"lambda_{lam:g}"] = {"cold": cold_run, "warm": warm_run}
+        previous = result.volume
+    return figures
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reference-iterations", type=int, default=2000)
-    parser.add_argument("--model", default="resampled", choices=["resampled", "sensor"])
-    parser.add_argument("--variants", default="lipschitz,deflated,deflated+restart")
+    parser.add_argument("--reference-iterations", type=int, default=400)
+    parser.add_argument("--budget", type=int, default=1500)
+    parser.add_argument("--variants", default="sparsa,sparsa-rank16,fista,fista-rank16,admm")
+    parser.add_argument("--tv-variants", default="admm-tv,tv")
+    parser.add_argument("--tv-budget", type=int, default=1000)
+    parser.add_argument("--tv-reference-iterations", type=int, default=800)
+    parser.add_argument("--no-warm-starts", action="store_true")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument(
-        "--references",
-        type=Path,
-        help="a previous run's --json output: take its reference objectives instead of "
-        "running the 2000-iteration references again (the problem is seeded, so they repeat)",
-    )
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as cache:
         os.environ["ZCAM_CACHE_DIR"] = cache
@@ -121,102 +217,37 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def to_level(built, variant: str, level: float, limit: int):
-    """Run `variant` until the objective is at or below `level` (at most `limit` iterations)."""
-    return solve(built, variant, limit, callback=lambda k, state: state.report.objective <= level)
-
-
-def warm(built, level: float, limit: int) -> dict[str, object]:
-    """Time to `level` with the eigenpairs in the disk cache (a first run stores them)."""
-    del os.environ["ZCAM_CACHE_MAX_MB"]
-    solve(built, "deflated", 1)
-    result, stamps, _ = to_level(built, "deflated", level, limit)
-    return {
-        "setup_s": result.setup_s,
-        "iterations_to_1e-3_of_plain_2000": result.iterations,
-        "seconds_to_1e-3_of_plain_2000": stamps[-1],
-    }
-
-
-def reference_runs(built, args: argparse.Namespace, figures: dict[str, object]) -> dict:
-    """Both 2000-iteration runs, the reference objectives, and every variant's times to them."""
-    runs = {
-        variant: solve(built, variant, args.reference_iterations)
-        for variant in ("lipschitz", "deflated")
-    }
-    references = {
-        "plain_2000": runs["lipschitz"][0].history["objective"][-1],
-        "best_2000": min(min(r.history["objective"]) for r, _, _ in runs.values()),
-    }
-    for variant in args.variants.split(","):
-        if variant not in runs:
-            level = references["best_2000"] * (1 + TARGET)
-            runs[variant] = to_level(built, variant, level, args.reference_iterations)
-        result, stamps, method = runs[variant]
-        objective = np.array(result.history["objective"])
-        entry: dict[str, object] = {
-            "setup_s": result.setup_s,
-            "objective_after_all": result.history["objective"][-1],
-            "restarts": method.restarts,
-            "backtracks": method.backtracks,
-        }
-        for name, value in references.items():
-            reached = np.nonzero(objective <= value * (1 + TARGET))[0]
-            iterations = int(reached[0]) + 1 if reached.size else None
-            entry[f"iterations_to_1e-3_of_{name}"] = iterations
-            entry[f"seconds_to_1e-3_of_{name}"] = stamps[iterations - 1] if iterations else None
-        figures[variant] = entry
-    for name in references:
-        key = f"iterations_to_1e-3_of_{name}"
-        plain = figures["lipschitz"][key] or args.reference_iterations
-        for variant in args.variants.split(","):
-            entry = figures[variant]
-            if entry[key]:
-                entry[f"fewer_iterations_than_plain_{name}"] = plain / entry[key]
-    return references
-
-
 def measure(args: argparse.Namespace) -> dict[str, object]:
-    built, centres = problem(args.model)
+    built, centres = problem()
+    op = built.operator
     figures: dict[str, object] = {
         "cores": os.cpu_count(),
-        "model": args.model,
+        "load_1min_before": os.getloadavg()[0],
         "scene_shape": list(built.scene.shape),
-        "fft_shape": list(
-            getattr(built.operator, "fft_shape", None) or built.operator.inner.fft_shape
-        ),
+        "fft_shape": list(op.fft_shape),
     }
-    values, _ = built.operator.top_eigenpairs(8)
-    figures["eigenvalues_over_top"] = [float(f"{v:.3g}") for v in values / values[0]]
-    if args.references:
-        previous = json.loads(args.references.read_text(encoding="utf-8"))
-        references = previous["reference_objectives"]
-        figures["reference_objectives_from"] = str(args.references)
-        plain_level = references["plain_2000"] * (1 + TARGET)
-        result, stamps, _ = to_level(built, "deflated", plain_level, args.reference_iterations)
-        figures["deflated"] = {
-            "setup_s": result.setup_s,
-            "iterations_to_1e-3_of_plain_2000": result.iterations,
-            "seconds_to_1e-3_of_plain_2000": stamps[-1],
-        }
-    else:
-        references = reference_runs(built, args, figures)
-    figures["reference_objectives"] = references
-    for name in references:
-        reached, _, _ = to_level(
-            built, "deflated", references[name] * (1 + TARGET), args.reference_iterations
-        )
-        figures[f"balls_at_1e-3_of_{name}_deflated"] = balls(reached.volume, built.scene, centres)
-    load = os.getloadavg()[0]
-    for variant in ("lipschitz", "deflated"):
-        result, _, _ = solve(built, variant, 50)
-        figures[f"{variant}_50_iterations_s"] = result.elapsed_s
-        figures[f"{variant}_50_iterations_setup_s"] = result.setup_s
-        figures[f"balls_at_50_{variant}"] = balls(result.volume, built.scene, centres)
-    figures["load_1min"] = [load, os.getloadavg()[0]]
-    plain_level = references["plain_2000"] * (1 + TARGET)
-    figures["deflated_warm"] = warm(built, plain_level, args.reference_iterations)
-    figures["load_1min_after_warm"] = os.getloadavg()[0]
+    pair_before = pair_s(op)
+    l1 = minimum(built, ["sparsa"], "l1", args.reference_iterations)
+    figures["l1_minimum"] = l1
+    level = l1["objective"] * (1 + TARGET)
+    timings: dict[str, object] = {}
+    for variant in args.variants.split(","):
+        timings[variant], result = time_to(built, variant, "l1", level, args.budget, pair_before)
+        if variant == "sparsa" and timings[variant]["reached"]:
+            figures["balls_at_1e-3_sparsa"] = balls(result.volume, built.scene, centres)
+    if args.tv_variants:
+        tv = minimum(built, args.tv_variants.split(",")[:1], "tv", args.tv_reference_iterations, 1)
+        figures["tv_minimum"] = tv
+        tv_level = tv["objective"] * (1 + TARGET)
+        for variant in args.tv_variants.split(","):
+            timings[variant], _ = time_to(
+                built, variant, "tv", tv_level, args.tv_budget, pair_before
+            )
+    if not args.no_warm_starts:
+        figures["warm_starts"] = warm_starts(built, args, pair_before)
+    figures["pair_s"] = {"before": pair_before, "after": pair_s(op)}
+    figures["time_to_1e-3_of_minimum"] = timings
+    figures["load_1min_after"] = os.getloadavg()[0]
     return figures
 
 

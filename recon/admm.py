@@ -30,15 +30,23 @@ scene; v − y₁ is H x outside the window and (v − y₁) on it, and Dᵀ(u �
 a correction on the scene, so an iteration transforms two real arrays at L forward and two back
 (x and H x), plus the operator's own pruned forward for the objective.
 
-Penalty parameters (Boyd et al. 2011, §3.4.1, residual balancing). With κ = max|K̂| (‖H‖), μ₁
-is dimensionless and μ₂, μ₃ are ρ₂κ², ρ₃κ²: the iterates are then the same for any scaling of
-the data or of the operator. They start at μ₁ = 1, ρ₃ = ρ₂ = 1e-3 and every `BALANCE_EVERY`
-iterations each is doubled when its primal residual exceeds its dual residual ten times, halved
-in the opposite case (the scaled dual divided or multiplied to match), with the residuals in
-units of the normalized operator H/κ: r₁ = ‖(H x − v)‖, s₁ = μ₁‖Hᵀ(v − v_prev)‖/κ (one extra
-transform, on balancing iterations only); r₃ = κ‖x − w‖, s₃ = μ₃‖w − w_prev‖/κ; r₂ = κ‖D x − u‖,
-s₂ = μ₂‖u − u_prev‖/κ on the penalized differences. Balancing stops after `BALANCE_UNTIL`
-iterations, which keeps ADMM's convergence guarantee (finitely many changes).
+Penalty parameters. μ₁ weighs the data split against the data term's unit curvature and starts
+at 1; μ₃ (and μ₂ for TV) start at ρ·μ₁·m̄ with m̄ = mean|K̂|² = ‖k̄‖² (Parseval) the mean power
+of the kernel: in the x-update's filter μ₁|K̂|²/(μ₁|K̂|² + μ₃), frequencies above the mean
+power come from the data, those below from w, and everything then scales with the data and the
+operator (the iterates are the same for any scaling of either). ρ = 3 for L1 and Tikhonov, 1
+for TV (`INITIAL_RELATIVE_PENALTY`), the best of 0.3, 1, 3 and 10 on a small M-sequence problem
+(tests/test_admm.py's): a start that far below or above the mean power, 1e-3 or 1e3, took 10 to
+100 times as many iterations. They are then adapted by residual balancing (Boyd et al. 2011,
+§3.4.1), split by split: every `BALANCE_EVERY` iterations up to `BALANCE_UNTIL` (finitely many
+changes keep ADMM's convergence), a parameter doubles when its primal residual exceeds its dual
+`BALANCE_RATIO` = 100 times and halves in the opposite case (its scaled dual divided or
+multiplied to match). The residuals are in the units of H/√m̄: r₁ = ‖H x − v‖,
+s₁ = μ₁‖Hᵀ(v − v_prev)‖/√m̄ (by Parseval, one extra transform on balancing iterations only),
+r₃ = √m̄‖x − w‖, s₃ = μ₃‖w − w_prev‖/√m̄, r₂ = √m̄‖D x − u‖, s₂ = μ₂‖u − u_prev‖/√m̄. Boyd's
+ratio of 10 halved the parameters every few checks from the mean-power start and slowed
+convergence ten-fold there; at 100 it leaves a good start alone (one change at most) and brings
+a start 1e3 too large back to the mean power in nine changes (tests/test_admm.py).
 
 Each iteration reports the objective above at t = w restricted to the scene (feasible: t ≥ 0 and
 supported on the scene), so its history compares with the other solvers' iteration by
@@ -72,12 +80,10 @@ from zcam.recon.solvers import (
 )
 
 INITIAL_DATA_PENALTY = 1.0
-INITIAL_RELATIVE_PENALTY = 1.0
 BALANCE_EVERY = 10
-BALANCE_UNTIL = 1000
-BALANCE_RATIO = 10.0
+BALANCE_UNTIL = 100
+BALANCE_RATIO = 100.0
 BALANCE_FACTOR = 2.0
-KAPPA_RMS = True
 
 
 class AdmmPenalty(StrEnum):
@@ -86,6 +92,10 @@ class AdmmPenalty(StrEnum):
     L1 = "l1"
     TV = "tv"
     TIKHONOV = "tikhonov"
+
+
+INITIAL_RELATIVE_PENALTY = {AdmmPenalty.L1: 3.0, AdmmPenalty.TV: 1.0, AdmmPenalty.TIKHONOV: 3.0}
+"""μ₃/(μ₁·mean|K̂|²) (and μ₂'s) at the start, per penalty (module docstring)."""
 
 
 def _rfftn(values: np.ndarray, out: np.ndarray, workers: int) -> None:
@@ -151,7 +161,6 @@ class Admm(Method):
     def setup(self) -> None:
         conv, op = self.convolution, self.op
         spectrum = conv._spectrum
-        self.kappa = math.sqrt(conv.lipschitz_bound())
         if self.penalty == AdmmPenalty.TIKHONOV:
             self.lambda_abs = self.lambda_rel * op.lipschitz()
         else:
@@ -177,8 +186,8 @@ class Admm(Method):
         self.plane_work = np.empty(spectrum.shape[1:], dtype=np.complex64)
         self.inverse_work = np.empty(spectrum.shape[1:], dtype=DTYPE)
         mean_power = self._mean_power()
-        self.kappa = math.sqrt(mean_power) if KAPPA_RMS else self.kappa
-        scale = INITIAL_DATA_PENALTY * INITIAL_RELATIVE_PENALTY * mean_power
+        self.rms_gain = math.sqrt(mean_power)
+        scale = INITIAL_DATA_PENALTY * INITIAL_RELATIVE_PENALTY[self.penalty] * mean_power
         self.mu = {
             "data": INITIAL_DATA_PENALTY,
             "tv": scale if self.penalty == AdmmPenalty.TV else 0.0,
@@ -199,8 +208,12 @@ class Admm(Method):
         return self.w
 
     def _mean_power(self) -> float:
-        """The mean of |K̂|² over the whole spectrum (= ‖k̄‖², Parseval), from the rfft half."""
-        spectrum = self.convolution._spectrum
+        """m̄ = mean|K̂|² over the whole spectrum (= ‖k̄‖², Parseval)."""
+        return self._energy(self.convolution._spectrum)
+
+    def _energy(self, spectrum: np.ndarray) -> float:
+        """Σ_f |F_f|²/N over the whole spectrum F of a real array on the grid (N points), from
+        its rfft half: the array's energy ‖f‖², by Parseval."""
         lx = self.convolution.fft_shape[2]
         weights = np.full(spectrum.shape[2], 2.0)
         weights[0] = 1.0
@@ -301,11 +314,11 @@ class Admm(Method):
         y3_scene -= centre
         np.subtract(centre, self.w, out=self.w)
         self.w_change = _norm(self.w)
-        dual = mu * self.w_change / self.kappa
+        dual = mu * self.w_change / self.rms_gain
         self.w, self.w_step = centre, self.w
         np.subtract(x_scene, self.w, out=self.w_step)
         outside = _norm(self.x) ** 2 - _norm(x_scene) ** 2
-        primal = self.kappa * math.sqrt(max(outside, 0.0) + _norm(self.w_step) ** 2)
+        primal = self.rms_gain * math.sqrt(max(outside, 0.0) + _norm(self.w_step) ** 2)
         return primal, dual
 
     def _tv_update(self) -> tuple[float, float]:
@@ -338,44 +351,30 @@ class Admm(Method):
             np.subtract(y2[axis], z[axis], out=work)
             primal += _norm(work) ** 2
         self.scene_work = work
-        return self.kappa * math.sqrt(primal), self.mu["tv"] * math.sqrt(dual) / self.kappa
+        return self.rms_gain * math.sqrt(primal), self.mu["tv"] * math.sqrt(dual) / self.rms_gain
 
     def _data_dual_residual(self) -> float:
-        """s₁ = μ₁‖Hᵀ(v − v_prev)‖/κ, v − v_prev in p, by Parseval over the rfft spectrum."""
+        """s₁ = μ₁‖Hᵀ(v − v_prev)‖/√m̄, v − v_prev in p, by Parseval."""
         _rfftn(self.p, self.b_hat, self.workers)
-        spectrum = self.convolution._spectrum
-        lx = self.convolution.fft_shape[2]
-        weights = np.full(spectrum.shape[2], 2.0)
-        weights[0] = 1.0
-        if lx % 2 == 0:
-            weights[-1] = 1.0
-        total = 0.0
-        plane = self.inverse_work
-        for z in range(spectrum.shape[0]):
-            np.multiply(self.b_hat[z], spectrum[z], out=self.b_hat[z])
-            np.abs(self.b_hat[z], out=plane)
-            np.square(plane, out=plane)
-            total += float(plane.sum(axis=0, dtype=np.float64) @ weights)
-        norm = math.sqrt(total / math.prod(self.convolution.fft_shape))
-        return self.mu["data"] * norm / self.kappa
+        self.b_hat *= self.convolution._spectrum
+        return self.mu["data"] * math.sqrt(self._energy(self.b_hat)) / self.rms_gain
 
     def _balance(self, residuals: dict[str, tuple[float, float]]) -> dict[str, float]:
-        """Residual balancing of one common scale of the penalty parameters (their ratios, the
-        x-update's filter, stay): the factor each was multiplied by."""
-        primal = math.sqrt(sum(r**2 for r, _ in residuals.values()))
-        dual = math.sqrt(sum(d**2 for _, d in residuals.values()))
-        factor = 1.0
-        if primal > BALANCE_RATIO * dual:
-            factor = BALANCE_FACTOR
-        elif dual > BALANCE_RATIO * primal:
-            factor = 1.0 / BALANCE_FACTOR
-        if factor == 1.0:
-            return {}
-        for key in residuals:
+        """Residual balancing, split by split: the factor each penalty parameter was
+        multiplied by (2 where its primal residual exceeds `BALANCE_RATIO` times its dual, ½
+        in the opposite case)."""
+        factors = {}
+        for key, (primal, dual) in residuals.items():
+            if primal > BALANCE_RATIO * dual:
+                factors[key] = BALANCE_FACTOR
+            elif dual > BALANCE_RATIO * primal:
+                factors[key] = 1.0 / BALANCE_FACTOR
+        for key, factor in factors.items():
             self.mu[key] *= factor
-        self.balances += 1
-        self._update_inverse()
-        return dict.fromkeys(residuals, factor)
+        if factors:
+            self.balances += 1
+            self._update_inverse()
+        return factors
 
     def _finish(self, factors: dict[str, float]) -> None:
         """Rescale the scaled duals by the balancing factors; q on the window ← v − y₁; p ← the

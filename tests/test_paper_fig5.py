@@ -16,12 +16,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from zcam.config.recon import ReconSettings
 from zcam.config.sim import RenderSettings
 from zcam.recon.evaluate import locate_points
 from zcam.recon.grids import inverse_gaps_mm
 from zcam.recon.masks import mask_from_name
 from zcam.recon.reconstruct import ModelPath, StackGeometry, build_problem, solve_problem
+from zcam.recon.registry import solver_spec
 from zcam.sim.render import Renderer, SensorGeometry
 from zcam.sim.scenes import spheres
 
@@ -33,7 +33,7 @@ GAPS_MM = inverse_gaps_mm(5.0, 10.0, 64)
 PIXEL_PITCH_MM = 0.0768
 SENSOR = SensorGeometry((114, 171), PIXEL_PITCH_MM)
 DYNAMIC_RANGE_DB = 71.95
-LAMBDA_REL = ReconSettings().lambda_for("fista")  # the profile default (also Tikhonov's)
+LAMBDA_REL = solver_spec("fista").default_lambda_rel  # the registry default (also Tikhonov's)
 MASKS = {"pinhole": 0.1, "stereo": 0.1, "mseq-2-4": 0.1, "mseq-2-8": 0.03}
 INTERIOR = [1, 2, 3]
 

@@ -155,7 +155,10 @@ def test_static_sensor_uses_one_frame_and_the_sensor_model_runs(stack, capsys):
         (["--bin", "0"], "--bin: expected an integer ≥ 1"),
         (["--roi", "40", "0", "48", "48"], "roi: x + width and y + height must lie within"),
         (["--roi", "0", "0", "1", "8", "--bin", "2"], "roi: expected x, y ≥ 0 and width, height"),
-        (["--solver", "fista,nosuch"], "--solver: expected one or more of tikhonov,fista,tv,sparsa,admm"),
+        (
+            ["--solver", "fista,nosuch"],
+            "--solver: expected one or more of tikhonov,fista,tv,sparsa,admm",
+        ),
         (["--lambda", "0.01,x"], "--lambda: expected numbers separated by commas"),
     ],
 )
