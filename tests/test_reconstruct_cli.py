@@ -243,8 +243,11 @@ def test_tol_stops_on_the_relative_objective_change(stack, capsys):
 
 @pytest.mark.slow
 def test_binning_is_a_sensor_of_twice_the_pitch(stack, tmp_path, capsys):
-    """--bin 2 against the same scene rendered onto a 24 × 32 sensor of 0.1 mm pixels."""
-    assert reconstruct(stack, "binned", "--bin", "2", "--iters", "30", "--json") == 0
+    """--bin 2 against the same scene rendered onto a 24 × 32 sensor of 0.1 mm pixels (FISTA,
+    whose fixed steps make the volume a smooth function of the data: SpaRSA's accepted steps
+    amplify the renders' rounding to 1.6e-4 in 30 iterations)."""
+    argv = ("--bin", "2", "--iters", "30", "--solver", "fista", "--json")
+    assert reconstruct(stack, "binned", *argv) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["bin"] == 2 and printed["pixel_pitch_mm"] == pytest.approx(2 * PITCH_MM)
     binned, grid = read_model(stack / "binned")
@@ -275,6 +278,8 @@ def test_binning_is_a_sensor_of_twice_the_pitch(stack, tmp_path, capsys):
         "25",
         "--iters",
         "30",
+        "--solver",
+        "fista",
     ]
     assert zcam([str(a) for a in argv]) == 0
     direct, direct_grid = read_model(tmp_path / "direct")

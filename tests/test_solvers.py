@@ -1,7 +1,9 @@
 """Solvers on synthetic problems built with the real operator and an M-sequence mask kernel.
 
 References: known simulator truth (the volume that generated noiseless data), a dense direct
-solve in float64 of the Tikhonov normal equations, and exact scaling laws of the problem.
+solve in float64 of the Tikhonov normal equations, exact scaling laws of the problem, the
+minimum another solver reaches on the same problem, numpy's FFTs, and a hand count of pieces.
+ADMM (`recon.admm`) and SpaRSA (`recon.sparsa`) take the tests the other solvers take.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from zcam.config.recon import ReconSettings
+from zcam.recon import admm as admm_module
+from zcam.recon.admm import admm
 from zcam.recon.grids import MeasurementGrid, SceneGrid
 from zcam.recon.kernel import kernel
 from zcam.recon.masks import mask_from_name
@@ -21,10 +25,13 @@ from zcam.recon.solvers import (
     TotalVariationProx,
     _gradient,
     _gradient_adjoint,
+    constant_pieces,
     fista,
+    run,
     tikhonov,
     total_variation,
 )
+from zcam.recon.sparsa import sparsa
 
 
 def model(depth_near_mm: float, depth_far_mm: float):
@@ -120,26 +127,47 @@ def test_tv_beats_unregularized_on_piecewise_constant_phantom(two_planes, blocks
     assert objective[-1] < objective[0]
 
 
-@pytest.mark.parametrize(
-    ("solver", "lambda_rel"), [(fista, 1e-4), (total_variation, 1e-4), (tikhonov, 1e-2)]
-)
-def test_lambda_rel_is_invariant_to_data_scale(two_planes, blocks, solver, lambda_rel):
+def admm_tv(op, data, **options):
+    return admm(op, data, penalty="tv", **options)
+
+
+def admm_tikhonov(op, data, **options):
+    return admm(op, data, penalty="tikhonov", **options)
+
+
+SOLVERS = {
+    "fista": (fista, 1e-4),
+    "tv": (total_variation, 1e-4),
+    "tikhonov": (tikhonov, 1e-2),
+    "sparsa": (sparsa, 1e-4),
+    "admm": (admm, 1e-4),
+    "admm-tv": (admm_tv, 1e-4),
+    "admm-tikhonov": (admm_tikhonov, 1e-2),
+}
+"""Every built-in solver, with a λ_rel for the synthetic problems."""
+
+
+@pytest.mark.parametrize("name", list(SOLVERS))
+def test_lambda_rel_is_invariant_to_data_scale(two_planes, blocks, name):
+    solver, lambda_rel = SOLVERS[name]
     _, data = blocks
     options = dict(lambda_rel=lambda_rel, max_iterations=30, tol=0, progress=False)
     base = solver(two_planes, data, **options)
     scaled = solver(two_planes, 1000.0 * data, **options)
     assert relative_error(scaled.volume / 1000.0, base.volume) <= 1e-4
     assert scaled.lambda_abs == pytest.approx(
-        base.lambda_abs * (1.0 if solver is tikhonov else 1000.0), rel=1e-4
+        base.lambda_abs * (1.0 if "tikhonov" in name else 1000.0), rel=1e-4
     )
 
 
-def test_lambda_rel_is_invariant_to_operator_scale(three_planes, sparse_truth):
+@pytest.mark.parametrize("name", ["fista", "sparsa", "admm", "admm-tv"])
+def test_lambda_rel_is_invariant_to_operator_scale(three_planes, sparse_truth, name):
+    solver, _ = SOLVERS[name]
     op, values = three_planes
     _, data = sparse_truth
     options = dict(lambda_rel=1e-3, max_iterations=60, tol=0, progress=False)
-    base = fista(op, data, **options)
-    louder = fista(ConvolutionOperator(10.0 * values, op.input_shape, workers=1), data, **options)
+    base = solver(op, data, **options)
+    louder = solver(ConvolutionOperator(10.0 * values, op.input_shape, workers=1), data, **options)
     assert relative_error(10.0 * louder.volume, base.volume) <= 1e-4
 
 
@@ -183,7 +211,7 @@ class RecordingBlasThreads(LinearOperator):
         self.operator._adjoint(y, out)
 
 
-@pytest.mark.parametrize("solver", ["fista", "tikhonov", "tv"])
+@pytest.mark.parametrize("solver", ["fista", "tikhonov", "tv", "sparsa"])
 def test_blas_runs_on_one_thread_while_a_solver_runs_and_is_restored_after(
     three_planes, sparse_truth, solver
 ):
@@ -201,7 +229,8 @@ def test_blas_runs_on_one_thread_while_a_solver_runs_and_is_restored_after(
 def test_zero_data_gives_zero_volume(three_planes):
     op, _ = three_planes
     zero = np.zeros(op.output_shape, dtype=np.float32)
-    assert not fista(op, zero, max_iterations=5, progress=False).volume.any()
+    for name in ("fista", "sparsa", "admm", "admm-tv"):
+        assert not SOLVERS[name][0](op, zero, max_iterations=5, progress=False).volume.any()
     result = tikhonov(op, zero, max_iterations=5, progress=False)
     assert result.stop_reason is StopReason.CONVERGED and not result.volume.any()
 
@@ -265,7 +294,7 @@ def test_non_finite_data_is_rejected(three_planes, bad):
     op, _ = three_planes
     data = np.ones(op.output_shape, dtype=np.float32)
     data[0, 1, 2] = bad
-    for solver in (fista, tikhonov, total_variation):
+    for solver, _ in SOLVERS.values():
         with pytest.raises(ValueError, match="data: expected finite"):
             solver(op, data, progress=False)
 
@@ -420,7 +449,7 @@ def test_deflated_step_reaches_the_same_minimum_in_fewer_iterations(three_planes
 
 
 def test_restart_resets_the_momentum_and_keeps_the_answer(three_planes, sparse_truth):
-    from zcam.recon.solvers import Fista, l1_norm, prox_nonnegative_l1, run
+    from zcam.recon.solvers import Fista, l1_norm, prox_nonnegative_l1
 
     op, _ = three_planes
     _, data = sparse_truth
@@ -440,3 +469,130 @@ def test_restart_resets_the_momentum_and_keeps_the_answer(three_planes, sparse_t
     )
     assert method.restarts > 0
     assert relative_error(restarted.volume, plain.volume) <= 1e-2
+
+
+def test_sparsa_recovers_the_sparse_volume_and_takes_a_start(three_planes, sparse_truth):
+    op, _ = three_planes
+    truth, data = sparse_truth
+    result = sparsa(op, data, lambda_rel=1e-4, max_iterations=400, tol=0, progress=False)
+    assert relative_error(result.volume, truth) <= 1e-2
+    assert result.volume.min() >= 0.0
+    restarted = sparsa(
+        op, data, lambda_rel=1e-4, max_iterations=5, tol=0, progress=False, initial=result.volume
+    )
+    assert restarted.history["objective"][0] <= result.history["objective"][-1] * (1 + 1e-6)
+
+
+def test_sparsa_reaches_fistas_minimum_in_fewer_iterations(three_planes, sparse_truth):
+    """The default against FISTA's deflated step on the same problem and the same metric (14
+    against 23 iterations here; benchmarks/time_to_solution.py measures the paper's size)."""
+    op, _ = three_planes
+    _, data = sparse_truth
+    noisy = data + 0.01 * np.abs(data).max() * np.random.default_rng(2).standard_normal(
+        data.shape
+    ).astype(np.float32)
+    options = dict(lambda_rel=1e-3, tol=0, progress=False, max_iterations=800)
+    reference = fista(op, noisy, **options)
+    fast = sparsa(op, noisy, **options)
+    best = min(min(reference.history["objective"]), min(fast.history["objective"]))
+    assert relative_error(fast.volume, reference.volume) <= 1e-2
+
+    def iterations_to(history, level):
+        return int(np.argmax(np.array(history["objective"]) <= level)) + 1
+
+    level = best * (1 + 1e-3)
+    assert iterations_to(fast.history, level) < iterations_to(reference.history, level)
+
+
+def test_warm_started_fista_and_cg_continue_from_their_start(three_planes, sparse_truth):
+    op, _ = three_planes
+    _, data = sparse_truth
+    options = dict(tol=0, progress=False)
+    solution = tikhonov(op, data, lambda_rel=1e-2, max_iterations=300, **options)
+    again = tikhonov(
+        op, data, lambda_rel=1e-2, max_iterations=3, initial=solution.volume, **options
+    )
+    assert relative_error(again.volume, solution.volume) <= 1e-4
+    first = fista(op, data, lambda_rel=1e-3, max_iterations=400, **options)
+    more = fista(op, data, lambda_rel=1e-3, max_iterations=3, initial=first.volume, **options)
+    assert more.history["objective"][-1] <= first.history["objective"][-1] * (1 + 1e-5)
+
+
+def test_admm_tikhonov_matches_the_dense_solve(three_planes, sparse_truth):
+    """No constraint, a quadratic penalty: ADMM against the float64 normal equations."""
+    op, _ = three_planes
+    _, data = sparse_truth
+    result = admm(
+        op, data, lambda_rel=1e-2, penalty="tikhonov", max_iterations=1500, tol=0, progress=False
+    )
+    matrix = dense(op)
+    gram = matrix.T @ matrix + result.lambda_abs * np.eye(matrix.shape[1])
+    direct = np.linalg.solve(gram, matrix.T @ data.ravel().astype(np.float64))
+    assert relative_error(result.volume.ravel(), direct) <= 1e-3
+
+
+@pytest.mark.parametrize("penalty", ["l1", "tv"])
+def test_admm_reaches_the_other_solvers_minimum(two_planes, blocks, penalty):
+    _, data = blocks
+    options = dict(lambda_rel=1.5e-4, tol=0, progress=False)
+    reference = (fista if penalty == "l1" else total_variation)(
+        two_planes, data, max_iterations=3000, **options
+    )
+    result = admm(two_planes, data, penalty=penalty, max_iterations=1500, **options)
+    best = min(reference.history["objective"])
+    assert abs(result.history["objective"][-1] - best) <= 1e-3 * best
+    assert result.volume.min() >= 0.0
+
+
+def test_admm_residual_balancing_recovers_from_a_bad_start(three_planes, sparse_truth, monkeypatch):
+    """Penalties started 1000× above the mean-power rule: balancing brings them back and the
+    objective much nearer the minimum than the same start kept fixed."""
+    op, _ = three_planes
+    _, data = sparse_truth
+    reference = min(
+        fista(op, data, lambda_rel=1e-3, max_iterations=2000, tol=0).history["objective"]
+    )
+    monkeypatch.setitem(admm_module.INITIAL_RELATIVE_PENALTY, admm_module.AdmmPenalty.L1, 3e3)
+    gaps = {}
+    for until in (0, admm_module.BALANCE_UNTIL):
+        monkeypatch.setattr(admm_module, "BALANCE_UNTIL", until)
+        method = admm_module.Admm(op, data, 1e-3, admm_module.AdmmPenalty.L1)
+        result = run(method, max_iterations=600, tol=0, progress=False)
+        gaps[until] = result.history["objective"][-1] / reference - 1
+        if until:
+            assert method.balances > 0
+            assert method.mu["support"] < 1e-2 * 3e3 * method.rms_gain**2
+    assert gaps[admm_module.BALANCE_UNTIL] < 0.1 * gaps[0]
+
+
+def test_admm_refuses_a_model_whose_crop_is_not_a_diagonal(three_planes, sparse_truth):
+    op, _ = three_planes
+    _, data = sparse_truth
+    with pytest.raises(ValueError, match="admm: needs the resampled model"):
+        admm(RecordingBlasThreads(op), data, progress=False)
+
+
+def test_admm_transforms_and_total_variation_match_independent_ones():
+    rng = np.random.default_rng(7)
+    values = rng.standard_normal((4, 6, 10)).astype(np.float32)
+    spectrum = np.empty((4, 6, 6), dtype=np.complex64)
+    admm_module._rfftn(values, spectrum, workers=1)
+    np.testing.assert_allclose(spectrum, np.fft.rfftn(values), rtol=1e-4, atol=1e-4)
+    back = np.empty_like(values)
+    admm_module._irfftn(spectrum.copy(), back, workers=1)
+    np.testing.assert_allclose(back, values, atol=1e-5)
+    volume = np.abs(rng.standard_normal((3, 5, 7))).astype(np.float32)
+    method = admm_module.Admm.__new__(admm_module.Admm)
+    method.w, method.planes_work = volume, np.empty((4, 5, 7), dtype=np.float32)
+    assert method._total_variation() == pytest.approx(
+        TotalVariationProx(volume.shape).penalty(volume), rel=1e-5
+    )
+
+
+def test_constant_pieces_counts_the_flat_regions_off_zero():
+    volume = np.zeros((2, 6, 6), dtype=np.float32)
+    volume[0, :2, :2] = 1.0
+    volume[0, 4:, 4:] = 1.0
+    volume[1, 1:3, 1:3] = 0.5
+    volume[1, 3, 3] = 0.7
+    assert constant_pieces(volume) == 4.0
