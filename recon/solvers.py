@@ -44,13 +44,19 @@ A solver is a step function plus a prox:
   once in 2000 iterations, the iterates being far from the regime where momentum overshoots),
   and a warm start from 20 CG iterations of Tikhonov (λ_rel 3e-3 or 1e-4, clipped to t ≥ 0)
   left the objective after 100 more plain iterations at 4973 or 4596 against 5004 from zero,
-  for 20 iterations' cost; so restart is off by default and there is no warm start.
+  for 20 iterations' cost; so restart is off by default and a start (`initial`) is taken only
+  where one is given (the solution at a nearby λ: `recon.regularization_choice`'s path).
 - `total_variation`: the same FISTA step (`lipschitz` or `backtracking`) with the prox of
   λ_abs·TV + ι(t ≥ 0), computed by the fast gradient projection (FGP) of Beck & Teboulle's
   constrained TV denoising, warm-started from the previous dual field. TV is isotropic over
   forward differences in voxel units (Neumann boundary):
   TV(t) = Σ √((∂_z t)² + (∂_y t)² + (∂_x t)²).
-Iterates are float32 and every work array is allocated once in `setup`.
+Iterates are float32 and every work array is allocated once in `setup`. `tikhonov`, `fista` and
+`total_variation` take a start (`initial`, clipped to t ≥ 0 where the problem constrains it).
+
+Each solver is described once, by a `SolverSpec` (its function, default λ_rel, memory model,
+setup and iteration cost, eigenpairs, models, options, and what the choice of λ needs);
+`recon.registry` lists them. SpaRSA-L1, the default, is `recon.sparsa`; ADMM is `recon.admm`.
 """
 
 from __future__ import annotations

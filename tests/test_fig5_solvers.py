@@ -3,8 +3,8 @@
 The stack is ../shared/fixtures/fig5/mseq-2-8.npz (the five 0.2 mm balls rendered outside zcam,
 64 frames of 114 × 171 pixels), its noise drawn with a seeded RNG at the dynamic range named,
 binned and thinned to keep the suite quick: every 4th frame and 4 × 4 bins for ADMM (17 × 28 × 42
-voxels), every 2nd frame and 2 × 2 bins for λ (33 × 57 × 85). benchmarks/time_to_solution.py
-measures the paper's size.
+voxels), every 2nd frame and 2 × 2 bins for λ (33 × 57 × 85); the default solver's balls at the
+paper's size. benchmarks/time_to_solution.py measures the paper's size.
 
 References: the minimum FISTA (L1: SpaRSA, the default, as well) reaches on the same problem;
 the simulator's truth (each ball a lattice of points 0.02 mm apart, voxelized, and scaled to
@@ -106,6 +106,23 @@ def test_admm_localizes_every_ball(coarse, admm_runs, penalty):
     admm, best = admm_runs[penalty]
     assert all_found(best.volume, problem, centres)
     assert all_found(admm.volume, problem, centres)
+
+
+def test_the_default_solver_localizes_every_ball_at_the_papers_size(load_fixture):
+    """SpaRSA, 50 iterations at the default λ, on the whole stack (as tests/test_paper_fig5.py
+    runs FISTA)."""
+    fixture = load_fixture("mseq-2-8")
+    problem, *_ = stack(fixture, every=1, binning=1, dynamic_range_db=FIXTURE_DB)
+    spec = solver_spec("sparsa")
+    result = spec.solve(
+        problem.operator,
+        problem.data,
+        lambda_rel=spec.default_lambda_rel,
+        max_iterations=50,
+        tol=0,
+        progress=False,
+    )
+    assert all_found(result.volume, problem, fixture["sphere_centres_mm"])
 
 
 @pytest.fixture(scope="module")
