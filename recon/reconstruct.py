@@ -44,6 +44,7 @@ import scipy.ndimage as ndi
 import scipy.sparse
 
 from zcam.config.errors import InputError
+from zcam.config.recon import AUTO
 from zcam.recon.grids import KernelGrid, MeasurementGrid, SceneGrid
 from zcam.recon.masks import Mask
 from zcam.recon.operator import (
@@ -54,6 +55,7 @@ from zcam.recon.operator import (
     lanczos_basis_size,
 )
 from zcam.recon.registry import solver_spec
+from zcam.recon.regularization_choice import LambdaChoice, choose_lambda
 from zcam.recon.resample import SensorWindow, largest_inside_grid, resample_stack
 from zcam.recon.sensor_model import PixelFootprint, sensor_exact_operator
 from zcam.recon.solvers import DEFLATED_RANK, SolverResult
@@ -109,6 +111,8 @@ class Solution:
 
     problem: Problem
     result: SolverResult
+    lambda_choice: LambdaChoice | None = None
+    """How λ was chosen, for `lambda_rel="auto"`."""
 
     @property
     def volume(self) -> np.ndarray:
@@ -465,16 +469,19 @@ def solve_problem(
     problem: Problem,
     *,
     solver: str = "sparsa",
-    lambda_rel: float = 0.003,
+    lambda_rel: float | str = 0.003,
     iterations: int = 50,
     progress: bool | None = None,
     tol: float = 0.0,
     rank: int | None = None,
+    noise: float | None = None,
     **options: object,
 ) -> Solution:
     """Run a registered solver (`recon.registry`) on an assembled problem; `rank`: the
     eigenpairs of a solver that takes them (default `recon.solvers.DEFLATED_RANK`), ignored by
-    the others; `options`: the solver's own (its spec lists them)."""
+    the others; `options`: the solver's own (its spec lists them). `lambda_rel="auto"` chooses
+    λ (`recon.regularization_choice`) with `noise`, E‖n‖² in the data's units (None: GCV); the
+    choice is `Solution.lambda_choice`."""
     spec = solver_spec(solver)
     if iterations < 1:
         raise InputError(f"iterations: expected ≥ 1, got {iterations}")
@@ -485,6 +492,17 @@ def solve_problem(
     if spec.eigenpairs and rank is not None:
         options = {"rank": rank, **options}
     spec.check_options(options)
+    if lambda_rel == AUTO:
+        choice, result = choose_lambda(
+            spec,
+            problem.operator,
+            problem.data,
+            iterations=iterations,
+            noise=noise,
+            tol=tol,
+            options=dict(options),
+        )
+        return Solution(problem, result, choice)
     result = spec.solve(
         problem.operator,
         problem.data,

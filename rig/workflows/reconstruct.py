@@ -66,7 +66,7 @@ from zcam.recon.reconstruct import (
     window_geometry,
 )
 from zcam.recon.registry import solver_spec
-from zcam.recon.regularization_choice import choose_lambda, iterations_budget, noise_energy
+from zcam.recon.regularization_choice import iterations_budget, noise_energy
 from zcam.recon.resample import SensorWindow
 from zcam.recon.scene import cartesian_axes, to_cartesian
 from zcam.recon.solvers import SolverSpec
@@ -659,43 +659,33 @@ def execute(
         len(problem.planes),
         plan.n_frames,
     )
-    rank = setup.estimate.deflation_rank or None
+    energy = None
+    if variance is not None:
+        data_of, window, geometry = problem.data_of, setup.window, setup.geometry
+        energy = noise_energy(variance, lambda noise: data_of(window.apply(noise), geometry))
+    del variance
+    solve_start = time.perf_counter()
+    solution = solve_problem(
+        problem,
+        solver=setup.solver,
+        lambda_rel=setup.lambda_rel,
+        iterations=setup.iterations,
+        tol=setup.tol,
+        progress=None if progress else False,
+        rank=setup.estimate.deflation_rank or None,
+        noise=energy,
+    )
+    result, chosen = solution.result, solution.lambda_choice
     choice: dict[str, Any] | None = None
-    if auto:
-        spec = solver_spec(setup.solver)
-        energy = None
-        if variance is not None:
-            data_of, window, geometry = problem.data_of, setup.window, setup.geometry
-            energy = noise_energy(variance, lambda noise: data_of(window.apply(noise), geometry))
-        del variance
-        choice_start = time.perf_counter()
-        chosen, result = choose_lambda(
-            spec,
-            problem.operator,
-            problem.data,
-            iterations=setup.iterations,
-            noise=energy,
-            tol=setup.tol,
-            options={"rank": rank} if spec.eigenpairs and rank else {},
-        )
-        lambda_rel = chosen.lambda_rel
+    lambda_rel = float(chosen.lambda_rel if chosen is not None else setup.lambda_rel)
+    if chosen is not None:
         choice = {
             **chosen.to_dict(),
             "noise_source": noise_source,
-            "path_s": time.perf_counter() - choice_start - result.elapsed_s,
+            "path_s": time.perf_counter() - solve_start - result.elapsed_s,
         }
         log.info("λ_rel %.3g by %s (%s)", lambda_rel, chosen.rule, noise_source)
-    else:
-        lambda_rel = float(setup.lambda_rel)
-        result = solve_problem(
-            problem,
-            solver=setup.solver,
-            lambda_rel=lambda_rel,
-            iterations=setup.iterations,
-            tol=setup.tol,
-            progress=None if progress else False,
-            rank=rank,
-        ).result
+    del solution
     scene, timings = problem.scene, problem.timings_s
     del problem
     log.info(
