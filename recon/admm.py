@@ -94,6 +94,11 @@ class AdmmPenalty(StrEnum):
     TIKHONOV = "tikhonov"
 
 
+def solver_name(penalty: AdmmPenalty) -> str:
+    """The registry name: `admm` for L1, `admm-tv`, `admm-tikhonov`."""
+    return "admm" if penalty == AdmmPenalty.L1 else f"admm-{penalty.value}"
+
+
 INITIAL_RELATIVE_PENALTY = {AdmmPenalty.L1: 3.0, AdmmPenalty.TV: 1.0, AdmmPenalty.TIKHONOV: 3.0}
 """μ₃/(μ₁·mean|K̂|²) (and μ₂'s) at the start, per penalty (module docstring)."""
 
@@ -152,7 +157,7 @@ class Admm(Method):
     ) -> None:
         self.convolution, self.planes = _convolution(op)
         self.op, self.data, self.lambda_rel, self.penalty = op, data, lambda_rel, penalty
-        self.name = "admm" if penalty == AdmmPenalty.L1 else f"admm-{penalty.value}"
+        self.name = solver_name(penalty)
         self.data_norm = _norm(data)
         self.workers = self.convolution.workers
         self.iteration = 0
@@ -522,7 +527,7 @@ def _admm_with(penalty: AdmmPenalty):
 # forward (about 2.5 pairs at the paper's size, benchmarks/time_to_solution.py).
 SPECS = tuple(
     SolverSpec(
-        name="admm" if penalty == AdmmPenalty.L1 else f"admm-{penalty.value}",
+        name=solver_name(penalty),
         solve=_admm_with(penalty),
         summary=f"{description} by ADMM with DiffuserCam's splitting (resampled model)",
         default_lambda_rel=default,

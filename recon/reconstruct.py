@@ -44,7 +44,7 @@ import scipy.ndimage as ndi
 import scipy.sparse
 
 from zcam.config.errors import InputError
-from zcam.config.recon import AUTO
+from zcam.config.recon import AUTO, DEFAULT_SOLVER
 from zcam.recon.grids import KernelGrid, MeasurementGrid, SceneGrid
 from zcam.recon.masks import Mask
 from zcam.recon.operator import (
@@ -468,7 +468,7 @@ def _grid_planes(grid: MeasurementGrid, gaps_mm: np.ndarray) -> list[int]:
 def solve_problem(
     problem: Problem,
     *,
-    solver: str = "sparsa",
+    solver: str = DEFAULT_SOLVER,
     lambda_rel: float | str = 0.003,
     iterations: int = 50,
     progress: bool | None = None,
