@@ -22,13 +22,19 @@ import re
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Annotated, Any, Union
 
 import pydantic
-from pydantic import model_validator
+from pydantic import Field, model_validator
+from pydantic.fields import FieldInfo
 
 from zcam.config.base import Settings, Text
-from zcam.config.camera import CameraSettings, SimCamera
+from zcam.config.camera import (
+    CAMERA_BACKENDS,
+    CameraBlock,
+    SimCamera,
+    on_camera_registered,
+)
 from zcam.config.errors import InputError
 from zcam.config.optics import GeometrySettings, MaskSettings, MSequenceMask, SensorSettings
 from zcam.config.plan import PlanSettings
@@ -41,6 +47,19 @@ from zcam.config.stage import (
     check_homing_geometry,
     default_sim_home_direction,
 )
+
+
+def camera_settings_type() -> Any:
+    """The `[camera]` block's type: the settings models of every registered camera backend,
+    told apart by `kind`."""
+    models = tuple(backend.settings for backend in CAMERA_BACKENDS.values())
+    return Annotated[Union[models], Field(discriminator="kind")]  # noqa: UP007
+
+
+if TYPE_CHECKING:
+    CameraSettings = CameraBlock
+else:
+    CameraSettings = camera_settings_type()
 
 PROFILE_DIR = Path(__file__).parent / "profiles"
 MAX_PROFILE_BYTES = 8 * 1024 * 1024
@@ -77,6 +96,27 @@ class Profile(Settings):
     def _sensor_stays_behind_the_mask(self) -> Profile:
         check_homing_geometry(self.stage, self.geometry, self.plan)
         return self
+
+    @model_validator(mode="after")
+    def _camera_fits_the_sensor(self) -> Profile:
+        self.camera.check_sensor(self.sensor)
+        return self
+
+    @property
+    def frame_pixel_pitch_mm(self) -> float:
+        """The pitch (mm) of the pixels the camera delivers: the sensor's, times its binning."""
+        return self.sensor.pixel_pitch_mm * self.camera.frame_binning()
+
+
+def _rebuild_camera_field() -> None:
+    """Accept a camera kind registered after this module was loaded (`register_camera`)."""
+    Profile.model_fields["camera"] = FieldInfo.from_annotated_attribute(
+        camera_settings_type(), SimCamera()
+    )
+    Profile.model_rebuild(force=True)
+
+
+on_camera_registered(_rebuild_camera_field)
 
 
 def bundled_profiles() -> list[str]:

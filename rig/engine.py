@@ -63,6 +63,7 @@ from zcam.rig.errors import (
     StageRejected,
     StageStopped,
     StageTimeout,
+    StaleFrame,
     StorageError,
 )
 from zcam.rig.plan import Event
@@ -90,10 +91,6 @@ class FinishReason(enum.Enum):
     CAMERA_ERROR = "camera error"
     STORAGE_ERROR = "storage error"
     ERROR = "error"
-
-
-class StaleFrame(CameraError):
-    """The camera delivered a frame it had delivered before."""
 
 
 RETRYABLE = (StageTimeout, StageRejected, CameraTimeout, StaleFrame, InvalidFrame)

@@ -3,7 +3,7 @@
     RigError
     ├── StageError: StageTimeout, StageRejected, StageAlarm, StageLimit, StageDisconnected,
     │               StageNotHomed, StageStopped, PortBusy, ServiceLost
-    ├── CameraError: CameraTimeout, InvalidFrame
+    ├── CameraError: CameraTimeout, StaleFrame, InvalidFrame
     ├── StorageError: a run folder could not be written (a full disk, a read-only folder)
     └── AcquisitionStopped: a run that ended early (its frames are kept)
 
@@ -98,6 +98,11 @@ class CameraError(RigError):
 
 class CameraTimeout(CameraError):
     """No frame within the frame timeout."""
+
+
+class StaleFrame(CameraError):
+    """The camera delivered a frame it had delivered before (its frame number, or the engine's
+    frame counter, did not advance)."""
 
 
 class InvalidFrame(CameraError):

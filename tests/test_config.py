@@ -134,6 +134,20 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     "FileScene": {"path": "/scenes/scene.toml"},
     "SceneFile": {"objects": [{"kind": "points"}]},
     "OpenCVCamera": {"gain": 1.0, "frame_shape": [10, 20]},
+    "BaslerCamera": {
+        "serial_number": "40012345",
+        "user_name": "rig",
+        "pixel_format": "Mono12",
+        "gain_db": 1.0,
+        "black_level": 2.0,
+        "roi_px": [0, 0, 64, 48],
+        "emulator_images": "/frames",
+    },
+    "MicroManagerCamera": {
+        "config_file": "/mm/rig.cfg",
+        "micromanager_path": "/mm",
+        "device": "Camera",
+    },
     "GrblStage": {
         "steps_per_mm": 800.0,
         "home_position_mm": 12.0,

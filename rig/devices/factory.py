@@ -23,14 +23,17 @@ a control socket through which `zcam stage PROFILE stop` reaches it. When the po
 the port-owning service (`zcam stage PROFILE serve`), it returns a `ServiceStage` instead, a
 Stage that sends each request to the service.
 
-`open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open
-(`CAMERA_BACKENDS` maps each camera `kind` to the module and class of its driver, imported when
-the camera is opened, so that a stage command never loads OpenCV or numpy).
+`open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open: the
+driver that the block's registered backend names (`config.camera.CAMERA_BACKENDS`, which maps
+each camera `kind` to its settings model and the module and class of its driver), imported when
+the camera is opened, so that a stage command never loads OpenCV, numpy or a camera SDK.
 
 `open_devices(profile, home)` is both together, connected and open, as the acquisition engine
 needs them: the simulated rig (`zcam.rig.devices.simulated`) when the profile says so, else the
 bench devices. A bench stage that needs homing is refused (`StageNotHomed`, naming `--home`)
-before the camera opens, unless `home` is set. The virtual camera with an emulator served on a
+before the camera opens, unless `home` is set; the camera opens (its format checked against
+what the device allows) before the stage homes, so a camera that cannot deliver the profile's
+format is refused before anything moves. The virtual camera with an emulator served on a
 pty by `zcam sim serve` (another process) renders at the stage's read-back (that emulator has
 ideal mechanics), so a bench profile can be tried end to end on it.
 """
@@ -46,8 +49,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypedDict
 
-from zcam.config.camera import CameraSettings
+from zcam.config.camera import CameraBlock, camera_backend
 from zcam.config.errors import InputError
+from zcam.config.optics import SensorSettings
 from zcam.config.profile import Profile
 from zcam.config.stage import GrblStage, StageSettings, ZaberStage
 from zcam.rig.devices.grbl import GrblStageDriver
@@ -55,6 +59,7 @@ from zcam.rig.devices.ownership import is_owned_port
 from zcam.rig.devices.service import OwnedStage, ServiceStage, service_stage
 from zcam.rig.devices.stage import Stage, check_sim_camera, not_homed
 from zcam.rig.devices.zaber import ZaberStageDriver
+from zcam.rig.errors import CameraError
 
 if TYPE_CHECKING:
     from zcam.rig.devices.camera import Camera
@@ -265,23 +270,35 @@ OpenedStage = StageDriver | EmulatedStage | OwnedStage | ServiceStage
 service's client, or a driver with its emulator; a context manager."""
 
 
-CAMERA_BACKENDS: dict[str, tuple[str, str]] = {
-    "opencv": ("zcam.rig.devices.opencv_camera", "OpenCVCameraDriver"),
-}
-
-
-def open_camera(source: Profile | CameraSettings) -> Camera:
-    """The camera of a profile (or of a camera block), not yet open."""
-    settings = source.camera if isinstance(source, Profile) else source
-    backend = CAMERA_BACKENDS.get(settings.kind)
-    if backend is None:
+def open_camera(source: Profile | CameraBlock, sensor: SensorSettings | None = None) -> Camera:
+    """The camera of a profile (or of a camera block, with `sensor` or the default sensor
+    block), not yet open: the driver its registered backend names (`config.camera`), imported
+    now. A backend whose SDK is not installed is a `CameraError` naming the extra to install."""
+    if isinstance(source, Profile):
+        settings, sensor = source.camera, source.sensor
+    else:
+        settings = source
+    backend = camera_backend(settings.kind)
+    if backend.driver is None:
         raise InputError(
-            f"camera.kind: {settings.kind!r} has no backend here; the virtual camera is wired "
-            "in by the simulated rig"
+            f"camera.kind: {settings.kind!r} renders at an emulated stage's position; the "
+            "simulated rig opens it (stage.port = 'sim', or the pty of zcam sim serve)"
         )
-    module, name = backend
-    driver: Callable[[Any], Camera] = getattr(importlib.import_module(module), name)
-    return driver(settings)
+    module_name, _, class_name = backend.driver.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if backend.sdk is None or missing != backend.sdk.split(".")[0]:
+            raise
+        raise CameraError(
+            f"camera.kind {settings.kind!r}",
+            "open",
+            detail=f"needs {backend.sdk}, which is not installed here: "
+            f"pip install 'zcam[{backend.extra}]'",
+        ) from None
+    driver: Callable[[Any, SensorSettings], Camera] = getattr(module, class_name)
+    return driver(settings, sensor if sensor is not None else SensorSettings())
 
 
 @dataclass
@@ -318,17 +335,17 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
     write_truth: Callable[[Path], object] | None = None
     try:
         stage.connect()
-        if home:
-            stage.home()
-        elif stage.needs_homing:
+        if not home and stage.needs_homing:
             raise not_homed(stage.name)
-        if profile.camera.kind == "sim":
+        if camera_backend(profile.camera.kind).renders_at_stage:
             from zcam.rig.devices.simulated import camera_at_reading
 
             camera, write_truth = camera_at_reading(profile, stage.position)
         else:
             camera = open_camera(profile)
         camera.open()
+        if home:
+            stage.home()
         yield Devices(stage, camera, write_truth)
     finally:
         if camera is not None:

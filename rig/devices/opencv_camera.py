@@ -1,4 +1,4 @@
-"""OpenCV camera backend: the Camera (rig.camera) over `cv2.VideoCapture`.
+"""OpenCV camera backend: a `CameraBase` (rig.devices.camera) over `cv2.VideoCapture`.
 
 The source is a device index, a device path, a URL or a file pattern (`frame_%03d.png`, read
 by OpenCV's image-sequence backend), as `config.camera.OpenCVCamera` describes. Frames are 2D
@@ -15,8 +15,9 @@ within `frame_timeout_s` raises `CameraTimeout`, even when the backend's `read()
 reads run on a watchdog thread of their own, and a read that comes back after its caller timed
 out is dropped (its frame was taken at an unknown moment). A camera whose read is still blocked
 when it is closed is left unreleased rather than released under the blocked call. Errors of the
-backend (`cv2.error`, OSError) are `CameraError`s. `frame_counter` counts frames read from the
-device since `open`.
+backend (`cv2.error`, OSError) are `CameraError`s (the base class's rules: shape, dtype and
+bit depth of every frame, argument checks; the bit depth is the dtype's, which is all a capture
+says).
 
 A file pattern (`frame_%03d.png`, with backend `images`, or `any`, which would otherwise pick
 FFmpeg and reduce 16-bit PNGs to 8 bits) is read by zcam itself with `cv2.imread(...,
@@ -41,6 +42,8 @@ import numpy as np
 
 from zcam.config.camera import OpenCVCamera as OpenCVSettings
 from zcam.config.errors import InputError
+from zcam.config.optics import SensorSettings
+from zcam.rig.devices.camera import CameraBase, FrameFormat, Grab
 from zcam.rig.errors import CameraError, CameraTimeout
 
 log = logging.getLogger(__name__)
@@ -204,44 +207,21 @@ def to_gray(frame: np.ndarray) -> np.ndarray:
     raise InputError(f"frame: expected (rows, columns[, 1|3|4]) pixels, got shape {frame.shape}")
 
 
-class OpenCVCameraDriver:
-    """A Camera backed by `cv2.VideoCapture`."""
+class OpenCVCameraDriver(CameraBase):
+    """A Camera backed by `cv2.VideoCapture` (`sensor` is not used: a capture says its shape)."""
 
-    def __init__(self, settings: OpenCVSettings, name: str = "") -> None:
+    device_errors = (cv2.error, OSError)
+
+    def __init__(
+        self, settings: OpenCVSettings, sensor: SensorSettings | None = None, *, name: str = ""
+    ) -> None:
+        super().__init__(name or f"opencv:{settings.source}", settings.frame_timeout_s)
         self.settings = settings
-        self.name = name or f"opencv:{settings.source}"
         self._capture: Any = None
         self._watchdog: ReadWatchdog | None = None
         self._pending: np.ndarray | None = None
-        self._shape: tuple[int, int] = (0, 0)
-        self._dtype = np.dtype(np.uint8)
-        self._frame_counter = 0
-        self._exposure_s = math.nan
-        self._gain = math.nan
 
-    @property
-    def shape(self) -> tuple[int, int]:
-        """Frame shape (rows, columns), known after `open`."""
-        return self._shape
-
-    @property
-    def dtype(self) -> np.dtype:
-        """The raw frame dtype, known after `open`."""
-        return self._dtype
-
-    @property
-    def frame_counter(self) -> int:
-        """Frames read from the device since `open`."""
-        return self._frame_counter
-
-    def __enter__(self) -> OpenCVCameraDriver:
-        self.open()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def open(self) -> None:
+    def _do_open(self) -> FrameFormat:
         """Open the source, apply raw mode, exposure mode and gain, read the first frame."""
         settings = self.settings
         capture: Any = (
@@ -258,7 +238,6 @@ class OpenCVCameraDriver:
             )
         self._capture = capture
         self._watchdog = ReadWatchdog(capture.read, self.name)
-        self._frame_counter = 0
         if settings.raw:
             self._set_property("raw mode", cv2.CAP_PROP_CONVERT_RGB, 0.0)
         if settings.frame_shape is not None:
@@ -272,14 +251,14 @@ class OpenCVCameraDriver:
         self._exposure_s = self._read_exposure()
         self._gain = capture.get(cv2.CAP_PROP_GAIN)
         if settings.gain is not None:
-            self.set_gain(settings.gain)
-        first = self._read("open")
-        self._shape = (int(first.shape[0]), int(first.shape[1]))
-        self._dtype = first.dtype
+            self._gain = self._do_set_gain(settings.gain)
+        first = self._read("open", settings.frame_timeout_s)
         self._pending = first
+        shape = (int(first.shape[0]), int(first.shape[1]))
+        return FrameFormat(shape, first.dtype, 8 * first.dtype.itemsize)
 
-    def close(self) -> None:
-        """Release the device; safe to call twice."""
+    def _do_close(self) -> None:
+        """Release the device."""
         capture, self._capture = self._capture, None
         watchdog, self._watchdog = self._watchdog, None
         self._pending = None
@@ -315,42 +294,26 @@ class OpenCVCameraDriver:
             return math.nan
         return exposure_from_device(value, self.settings.exposure_unit)
 
-    def set_exposure(self, exposure_s: float) -> float:
+    def _do_set_exposure(self, exposure_s: float) -> float:
         """Request an exposure (s); return the read-back, or the request if unsupported."""
-        if not exposure_s > 0:
-            raise InputError(f"exposure_s: expected > 0, got {exposure_s}")
         unit = self.settings.exposure_unit
         readback = self._set_property(
             "exposure", cv2.CAP_PROP_EXPOSURE, exposure_to_device(exposure_s, unit)
         )
         if readback == _UNSUPPORTED:
-            self._exposure_s = exposure_s
-        else:
-            self._exposure_s = exposure_from_device(readback, unit)
-        return self._exposure_s
+            return exposure_s
+        return exposure_from_device(readback, unit)
 
-    def exposure(self) -> float:
-        """The exposure (s) last read back, or requested where the device cannot report it."""
-        return self._exposure_s
-
-    def set_gain(self, gain: float) -> float:
+    def _do_set_gain(self, gain: float) -> float:
         """Request a gain; return the read-back, or the request if unsupported."""
-        if not gain >= 0:
-            raise InputError(f"gain: expected >= 0, got {gain}")
         readback = self._set_property("gain", cv2.CAP_PROP_GAIN, gain)
-        self._gain = readback if readback != _UNSUPPORTED else gain
-        return self._gain
+        return readback if readback != _UNSUPPORTED else gain
 
-    def gain(self) -> float:
-        """The gain last read back (or requested, where unsupported)."""
-        return self._gain
-
-    def _read(self, command: str) -> np.ndarray:
-        """One frame from the device, gray, within the frame timeout."""
+    def _read(self, command: str, timeout_s: float) -> np.ndarray:
+        """One frame from the device, gray, within `timeout_s`."""
         self._device(command)
         watchdog = self._watchdog
         assert watchdog is not None  # set with the capture in `open`
-        timeout_s = self.settings.frame_timeout_s
         deadline = time.monotonic() + timeout_s
         while True:
             try:
@@ -360,7 +323,6 @@ class OpenCVCameraDriver:
             if result is not None:
                 ok, frame = result
                 if ok and frame is not None:
-                    self._frame_counter += 1
                     return to_gray(frame)
             if time.monotonic() >= deadline:
                 blocked = " (the driver's read() did not return)" if watchdog.outstanding else ""
@@ -369,36 +331,9 @@ class OpenCVCameraDriver:
                 )
             time.sleep(_NO_FRAME_PAUSE_S)
 
-    def _next_frame(self, command: str) -> np.ndarray:
+    def _do_grab(self, timeout_s: float) -> Grab:
+        """The frame read on open, then the next one from the device."""
         if self._pending is not None:
             frame, self._pending = self._pending, None
-            return frame
-        frame = self._read(command)
-        if frame.shape != self._shape or frame.dtype != self._dtype:
-            raise CameraError(
-                self.name,
-                command,
-                detail=f"frame {frame.shape} {frame.dtype} differs from the first "
-                f"{self._shape} {self._dtype}",
-            )
-        return frame
-
-    def discard(self, n_frames: int) -> None:
-        """Read and drop `n_frames` frames (those buffered during motion)."""
-        if n_frames < 0:
-            raise InputError(f"n_frames: expected >= 0, got {n_frames}")
-        for _ in range(n_frames):
-            self._next_frame("discard")
-
-    def capture(self, n_average: int = 1, raw: bool = False) -> np.ndarray:
-        """The float32 mean of `n_average` frames, or with `raw` one frame in its own dtype."""
-        if n_average < 1:
-            raise InputError(f"n_average: expected >= 1, got {n_average}")
-        if raw and n_average != 1:
-            raise InputError(f"raw: only with n_average = 1, got n_average = {n_average}")
-        if raw:
-            return self._next_frame("capture").copy()
-        total = np.zeros(self._shape, dtype=np.float64)
-        for _ in range(n_average):
-            total += self._next_frame("capture")
-        return (total / n_average).astype(np.float32)
+            return Grab(frame)
+        return Grab(self._read("capture", timeout_s))

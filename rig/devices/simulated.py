@@ -28,11 +28,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile
 from zcam.config.sim import SimSettings
+from zcam.rig.devices.camera import CameraBase, FrameFormat, Grab
 from zcam.rig.devices.factory import EmulatedStage, OpenedStage, open_stage, stage_driver
 from zcam.rig.errors import CameraTimeout
 from zcam.sim.faults import Faults
@@ -73,51 +72,49 @@ def _frame_timeout() -> type[Exception]:
     return FrameTimeout
 
 
-class SimulatedCamera:
-    """The virtual camera as a rig camera: its frame timeouts become `CameraTimeout`."""
+class SimulatedCamera(CameraBase):
+    """The virtual camera as a rig camera (a `CameraBase`): its frame timeouts become
+    `CameraTimeout`, its frame counter is the device's frame number (a stale frame repeats it),
+    and it averages by itself (its faults count captures, not frames)."""
 
-    def __init__(self, camera: VirtualCamera) -> None:
+    averages_itself = True
+
+    def __init__(self, camera: VirtualCamera, frame_timeout_s: float) -> None:
+        super().__init__(camera.name, frame_timeout_s)
         self.virtual = camera
-        self.name = camera.name
 
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.virtual.shape
-
-    @property
-    def dtype(self) -> np.dtype:
-        return self.virtual.dtype
-
-    @property
-    def frame_counter(self) -> int:
-        return self.virtual.frame_counter
-
-    def open(self) -> None:
+    def _do_open(self) -> FrameFormat:
         self.virtual.open()
+        self._exposure_s = self.virtual.exposure()
+        self._gain = self.virtual.gain()
+        bit_depth = self.virtual.sensor_model.bit_depth
+        return FrameFormat(self.virtual.shape, self.virtual.dtype, bit_depth)
 
-    def close(self) -> None:
+    def _do_close(self) -> None:
         self.virtual.close()
 
-    def set_exposure(self, exposure_s: float) -> float:
+    def _do_set_exposure(self, exposure_s: float) -> float:
         return self.virtual.set_exposure(exposure_s)
 
-    def exposure(self) -> float:
-        return self.virtual.exposure()
-
-    def set_gain(self, gain: float) -> float:
+    def _do_set_gain(self, gain: float) -> float:
         return self.virtual.set_gain(gain)
 
-    def gain(self) -> float:
-        return self.virtual.gain()
-
-    def capture(self, n_average: int = 1, raw: bool = False) -> np.ndarray:
+    def _capture(self, n_average: int, raw: bool) -> Grab:
         try:
-            return self.virtual.capture(n_average, raw)
+            frame = self.virtual.capture(n_average, raw)
         except _frame_timeout() as exc:
             raise CameraTimeout(self.name, "capture", detail=str(exc)) from exc
+        return Grab(frame, self.virtual.frame_counter)
 
-    def discard(self, n_frames: int) -> None:
+    def _do_grab(self, timeout_s: float) -> Grab:
+        return self._capture(1, raw=True)
+
+    def _do_average(self, n_average: int, timeout_s: float) -> Grab:
+        return self._capture(n_average, raw=False)
+
+    def _do_discard(self, n_frames: int, timeout_s: float) -> None:
         self.virtual.discard(n_frames)
+        self._count_frames(n_frames)
 
     def set_shutter(self, closed: bool) -> None:
         self.virtual.set_shutter(closed)
@@ -169,7 +166,9 @@ def camera_at_reading(
     truth = dataclasses.replace(profile_truth(profile), steps_error_rel=0.0, backlash_mm=0.0)
     from zcam.sim.camera import VirtualCamera
 
-    camera = SimulatedCamera(VirtualCamera(profile, reading_mm, truth))
+    camera = SimulatedCamera(
+        VirtualCamera(profile, reading_mm, truth), profile.camera.frame_timeout_s
+    )
     return camera, functools.partial(write_truth, truth)
 
 
@@ -199,7 +198,9 @@ def open_sim_rig(
         carriage_mm = emulator.carriage_mm
     from zcam.sim.camera import VirtualCamera
 
-    camera = SimulatedCamera(VirtualCamera(profile, carriage_mm, truth))
+    camera = SimulatedCamera(
+        VirtualCamera(profile, carriage_mm, truth), profile.camera.frame_timeout_s
+    )
     try:
         yield SimRig(stage, camera, truth)
     finally:

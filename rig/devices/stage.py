@@ -18,6 +18,7 @@ import os
 import re
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
+from zcam.config.camera import camera_backend
 from zcam.config.errors import InputError
 from zcam.rig.errors import StageLimit, StageNotHomed
 
@@ -90,12 +91,13 @@ def is_pty(port: str) -> bool:
 
 
 def check_sim_camera(camera_kind: str, port: str) -> None:
-    """Refuse the virtual camera with a real stage: it renders at an emulator's position, so it
-    needs `port = "sim"` or the pty of an emulator served by `zcam sim serve`."""
-    if camera_kind == "sim" and port != "sim" and not is_pty(port):
+    """Refuse a camera that renders at an emulator's position (the virtual camera) with a real
+    stage: it needs `port = "sim"` or the pty of an emulator served by `zcam sim serve`."""
+    renders = camera_backend(camera_kind).renders_at_stage
+    if renders and port != "sim" and not is_pty(port):
         raise InputError(
-            f"camera.kind: 'sim' renders at an emulated stage's position and needs stage.port "
-            f"= 'sim' or the pty of zcam sim serve, got {port!r}"
+            f"camera.kind: {camera_kind!r} renders at an emulated stage's position and needs "
+            f"stage.port = 'sim' or the pty of zcam sim serve, got {port!r}"
         )
 
 

@@ -36,6 +36,7 @@ from zcam.calib.record import (
     residual_images,
 )
 from zcam.calib.record import calibrate as calibrate_stacks
+from zcam.config.camera import camera_backend
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile
 from zcam.config.sim import PointsScene
@@ -348,7 +349,7 @@ def check_point_source_profile(profile: Profile, source_depth_mm: float | None, 
     given or taken from that simulated source.
     """
     simulated_depth = profile_source_depth_mm(profile)
-    if profile.camera.kind == "sim" and simulated_depth is None:
+    if camera_backend(profile.camera.kind).renders_at_stage and simulated_depth is None:
         raise InputError(
             f'{where}: [sim.scene]: expected one point source on the axis (kind = "points", '
             "positions_mm = [[0, 0, z_s]]) for a calibration stack"
