@@ -10,7 +10,10 @@ geometry: positions come from the events. `RunStatus.n_done` counts frames acqui
 goes on and frames committed (journalled) once it has ended. Each journal line holds the commanded
 position, the read-back, and the stage reading calibration and reconstruction use (`stage_mm`,
 DESIGN.md §4): the commanded position quantized to whole steps when the read-back agrees with it
-within the read-back's resolution (`StageSteps`), else the read-back.
+within the read-back's resolution (`StageSteps`), else the read-back. A camera that reports its
+device's values (`Reporting`) adds them: its description to the session's record
+(`camera_device`), each frame's values (a timestamp, a temperature, MMCore's tags) to its journal
+line (`camera_frames`); a camera without any adds nothing, so such runs are as before.
 
 Every frame is checked before it is handed over (`RunWriter.check_frame`: shape, dtype, values
 that fit the stored dtype, no NaN). A stage timeout or rejected command, a camera timeout, a stale
@@ -52,7 +55,7 @@ from tqdm import tqdm
 
 from zcam.config.errors import InputError
 from zcam.config.stage import GrblStage, StageSettings
-from zcam.rig.devices.camera import Camera, Shutter
+from zcam.rig.devices.camera import Camera, Reporting, Shutter
 from zcam.rig.devices.stage import Stage
 from zcam.rig.errors import (
     CameraError,
@@ -262,9 +265,10 @@ class Engine:
         return self._teardown(reason, error)
 
     def _prepare(self, n_todo: int) -> None:
-        self.writer.begin_session(
-            self.session, {"stage": self.stage.firmware, "camera": self.camera.name}
-        )
+        firmware: dict[str, Any] = {"stage": self.stage.firmware, "camera": self.camera.name}
+        if isinstance(self.camera, Reporting) and self.camera.description:
+            firmware["camera_device"] = self.camera.description
+        self.writer.begin_session(self.session, firmware)
         self._frames = FrameWriter(self.writer)
         if self.progress:
             self._bar = tqdm(
@@ -342,7 +346,7 @@ class Engine:
         self._check_fresh(event, frame, counter)
         frame = self.writer.check_frame(event.kind, frame, self.camera.name)
         stage_mm, stage_from = self.steps.stage_mm(event.target_mm, readback_mm)
-        return frame, {
+        info = {
             "commanded_mm": event.target_mm,
             "approach_mm": event.approach_mm,
             "readback_mm": readback_mm,
@@ -354,6 +358,9 @@ class Engine:
             "move_started": started,
             "captured": captured,
         }
+        if isinstance(self.camera, Reporting) and (frames := self.camera.frame_metadata):
+            info["camera_frames"] = frames
+        return frame, info
 
     def _capture(self, event: Event) -> tuple[float, np.ndarray, int]:
         """(time of the capture, the frame, the frame counter before it) after exposure,

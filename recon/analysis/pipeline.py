@@ -212,7 +212,7 @@ def analysis_grids(profile: Profile) -> tuple[MeasurementGrid, SceneGrid]:
         plan.gap_near_mm,
         plan.gap_far_mm,
         plan.n_positions,
-        profile.sensor.pixel_pitch_mm,
+        profile.frame_pixel_pitch_mm,
         tuple(profile.sensor.shape),
     )
     scene = SceneGrid.for_measurement(

@@ -35,7 +35,7 @@ def _command(args: argparse.Namespace) -> int:
         if radius is None:
             radius = mask_from_settings(profile.mask).support_radius_mm
         if pitch is None:
-            pitch = profile.sensor.pixel_pitch_mm
+            pitch = profile.frame_pixel_pitch_mm
         if gap is None:
             gap = profile.plan.gap_far_mm
         depths = depths or [profile.recon.depth_near_mm, profile.recon.depth_far_mm]

@@ -132,7 +132,8 @@ def select_device(settings: BaslerCamera, devices: Sequence[pylon.DeviceInfo]) -
     elif not matches:
         detail = f"no camera with {wanted}; attached: {attached}"
     else:
-        how = "camera.serial_number or camera.user_name" if len(matches) == len(devices) else wanted
+        chosen = settings.serial_number is not None or settings.user_name is not None
+        how = wanted if chosen else "camera.serial_number or camera.user_name"
         detail = f"{len(matches)} cameras match ({how} picks one); attached: {attached}"
     raise CameraError("basler", "open", detail=detail)
 

@@ -86,7 +86,7 @@ def export_ome_tiff(run_dir: str | Path, path: str | Path, *, allow_damaged: boo
     run = open_run(run_dir).verified(allow_damaged)
     if not len(run.indices):
         raise InputError(f"{run_dir}: no completed frames to export")
-    pitch_mm = run.profile.sensor.pixel_pitch_mm
+    pitch_mm = run.profile.frame_pixel_pitch_mm
     gaps_mm = run.gaps_mm.tolist()
     stage_mm = run.readback_mm.tolist()
     stack = run.completed()

@@ -972,7 +972,7 @@ class RunWriter:
         except OSError as exc:
             raise _storage_error(self.path / RECORD_NAME, "write the run record", exc) from None
 
-    def begin_session(self, kind: str, firmware: dict[str, str]) -> None:
+    def begin_session(self, kind: str, firmware: dict[str, Any]) -> None:
         """Record the start of an acquisition session (`start` or `resume`) and its devices."""
         self.record["sessions"].append({"kind": kind, "started": now_iso(), "firmware": firmware})
         self.save_record(status="running", firmware=firmware)
@@ -1008,7 +1008,8 @@ def array_attributes(
 ) -> dict[str, Any]:
     """The Zarr attributes of the `kind` array: pixel pitch, units, per-axis scale, and the
     gap (mm) planned for every slot with the stage reading and read-back of each frame taken."""
-    pitch_mm = float(record["profile"]["sensor"]["pixel_pitch_mm"])
+    binning = int(record["profile"]["camera"].get("binning", 1))
+    pitch_mm = float(record["profile"]["sensor"]["pixel_pitch_mm"]) * binning
     events = sorted(
         (e for e in record["plan"]["events"] if e["kind"] == kind), key=lambda e: e["index"]
     )

@@ -127,7 +127,7 @@ def source_depth(run: Run, given: float | None, option: str = "source_depth_mm")
 
 def check_compatible(first: Run, second: Run) -> None:
     """Two runs of one calibration must share the pixel pitch and the mask."""
-    pitch, other = first.profile.sensor.pixel_pitch_mm, second.profile.sensor.pixel_pitch_mm
+    pitch, other = first.profile.frame_pixel_pitch_mm, second.profile.frame_pixel_pitch_mm
     if pitch != other:
         raise InputError(
             f"{second.path}: inconsistent pixel pitch: expected {pitch} mm as in {first.path}, "
@@ -248,7 +248,7 @@ def calibrate(
         return ideal_calibration(
             stage_mm,
             gaps_mm,
-            profile.sensor.pixel_pitch_mm,
+            profile.frame_pixel_pitch_mm,
             (run.frames.shape[1], run.frames.shape[2]),
             depths[0] or profile_source_depth_mm(profile),
             inputs={"run": str(run.path), "skipped_frames": run.skipped_json()},
@@ -267,7 +267,7 @@ def calibrate(
     return calibrate_stacks(
         stack,
         run_mask(run),
-        profile.sensor.pixel_pitch_mm,
+        profile.frame_pixel_pitch_mm,
         second=second,
         wavelength_mm=wavelength_mm,
         drift_degree=drift_degree,

@@ -224,7 +224,7 @@ def resolve_pixel_pitch(stack: SourceStack, request: ImportRequest) -> tuple[flo
     if stack.pixel_pitch_mm is not None:
         return stack.pixel_pitch_mm, f"{request.source}"
     if request.profile_dir is not None:
-        return request.profile.sensor.pixel_pitch_mm, "--profile"
+        return request.profile.frame_pixel_pitch_mm, "--profile"
     raise InputError(
         f"{request.source}: no pixel pitch in the source; give --pixel-pitch-mm P or a --profile"
     )
@@ -330,7 +330,7 @@ def imported_profile(
     data["sim"] = None
     data["mask"] = mask
     data["sensor"].update(
-        pixel_pitch_mm=pitch_mm,
+        pixel_pitch_mm=pitch_mm / request.profile.camera.frame_binning(),
         shape=list(frames.shape[1:]),
         bit_depth=bit_depth(frames, request.profile.sensor.bit_depth),
     )
@@ -434,7 +434,7 @@ def import_summary(run: Run) -> dict[str, Any]:
         "frame_shape": list(frames.shape[1:]),
         "dtype": np.dtype(frames.dtype).str,
         "gap_range_mm": [float(run.gaps_mm[0]), float(run.gaps_mm[-1])],
-        "pixel_pitch_mm": run.profile.sensor.pixel_pitch_mm,
+        "pixel_pitch_mm": run.profile.frame_pixel_pitch_mm,
         "mask": run.profile.mask.model_dump(mode="json"),
     }
 

@@ -97,7 +97,7 @@ def run_frames(run: Run) -> np.ndarray:
 
 def calibrated_geometry(run: Run, calibration: Calibration) -> StackGeometry:
     """True gaps and drifts of a run's frames from a calibration; checks they belong together."""
-    pitch = run.profile.sensor.pixel_pitch_mm
+    pitch = run.profile.frame_pixel_pitch_mm
     if not math.isclose(pitch, calibration.pixel_pitch_mm, rel_tol=PITCH_RTOL):
         raise InputError(
             f"{run.path}: pixel pitch {pitch} mm differs from the calibration's {calibration.pixel_pitch_mm} mm"
