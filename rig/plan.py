@@ -303,3 +303,49 @@ def plan_summary(profile: Profile, plan: CheckedPlan) -> dict[str, Any]:
         "estimate_s": profile_duration_s(profile, plan.events),
         "events": [event.to_json() for event in plan.events],
     }
+
+
+UM_PER_MM = 1000.0
+MS_PER_S = 1000.0
+
+
+def useq_sequence(profile: Profile, plan: CheckedPlan) -> Any:
+    """The plan's frames as a useq-schema `MDASequence` (the `micromanager` extra), for a
+    pymmcore-plus user to run or inspect with their own tools.
+
+    The z plan holds the stage reading of every frame in the order the engine visits them, in
+    µm (Micro-Manager's stage unit); a setup event sets the exposure (ms). Dark frames, the
+    backlash approach and averaging have no place in an MDASequence: `metadata["zcam"]` states
+    them, with each frame's gap (uniform in 1/gap, as the plan is) and stage reading in mm.
+    """
+    try:
+        import useq
+    except ModuleNotFoundError:
+        raise InputError(
+            "--useq: needs useq-schema, which is not installed here: "
+            "pip install 'zcam[micromanager]'"
+        ) from None
+    frames = plan.frames
+    exposure_ms = profile.plan.exposure_s * MS_PER_S
+    return useq.MDASequence(
+        z_plan=useq.ZAbsolutePositions(absolute=[e.target_mm * UM_PER_MM for e in frames]),
+        setup=useq.MDAEvent(exposure=exposure_ms),
+        metadata={
+            "zcam": {
+                "description": profile.description,
+                "spacing": profile.plan.spacing,
+                "stage_mm": [e.target_mm for e in frames],
+                "gap_mm": [e.gap_mm for e in frames],
+                "approach_mm": [e.approach_mm for e in frames],
+                "exposure_s": profile.plan.exposure_s,
+                "n_average": profile.plan.n_average,
+                "n_dark": len(plan.darks),
+                "settle_s": profile.plan.settle_s,
+                "pixel_pitch_mm": profile.frame_pixel_pitch_mm,
+                "note": (
+                    "z positions are stage readings in µm; zcam also approaches each from "
+                    "approach_mm (backlash) and takes the dark frames with the light blocked"
+                ),
+            }
+        },
+    )

@@ -5,7 +5,8 @@ lines (this folder is on sys.path under pytest; tests never import it for anythi
 `frame_value(k)`; it reports its exposure (ms) and a Binning property. A test reaches the
 instance a core loaded through `ZcamTestCamera.latest` and can make the next frame hang (until
 released), come in another shape, or fail. `ZcamTestStage` is a Z stage in µm whose moves
-finish at once, for a pymmcore-plus MDA (`zcam import` of its OME-TIFF).
+finish at once, and `ZcamTestShutter` a shutter, for a pymmcore-plus MDA (whose engine opens
+and closes the Core-Shutter around each image).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import threading
 from typing import ClassVar
 
 import numpy as np
-from pymmcore_plus.experimental.unicore import SimpleCameraDevice, StageDevice
+from pymmcore_plus.experimental.unicore import ShutterDevice, SimpleCameraDevice, StageDevice
 
 SHAPE = (48, 64)
 
@@ -90,3 +91,17 @@ class ZcamTestStage(StageDevice):
 
     def set_origin(self) -> None:
         self._position_um = 0.0
+
+
+class ZcamTestShutter(ShutterDevice):
+    """A shutter that is as it was last set."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._open = False
+
+    def get_open(self) -> bool:
+        return self._open
+
+    def set_open(self, open: bool) -> None:
+        self._open = bool(open)

@@ -1,6 +1,6 @@
 """`zcam import SOURCE --out RUN`: turn a z-stack taken elsewhere into a regular run folder.
 
-    zcam import SOURCE --out RUN [--profile P] [--gaps-mm FILE] [--pixel-pitch-mm P]
+    zcam import SOURCE --out RUN [--profile P] [--gaps-mm FILE | --useq FILE] [--pixel-pitch-mm P]
                 [--flip-x] [--flip-y] [--transpose]
                 [--mask NAME [--mask-pitch-mm P] | --mask-cells FILE --mask-pitch-mm P] [--json]
 
@@ -11,8 +11,11 @@ its format, the sha256 of every file read and where each value came from. `zcam 
 `reconstruct`, `export` and `inspect` use it unchanged.
 
 Where values come from, first found wins:
-- gaps: `--gaps-mm FILE` (a folder's `file,gap_mm` CSV, else one gap per line); the source's
-  gaps; the source's stage readings (OME `PositionZ`) through the profile's D = D0 + g·s;
+- gaps: `--gaps-mm FILE` (a folder's `file,gap_mm` CSV, else one gap per line); the z
+  positions (µm) of `--useq FILE`, the useq-schema MDASequence that took the stack (a
+  pymmcore-plus MDA's OME-TIFF, from its OMETiffWriter, records none; `zcam plan --useq` writes
+  one), through the profile's D = D0 + g·s; the source's gaps; the source's stage readings (OME
+  `PositionZ`) through the geometry;
 - pixel pitch: `--pixel-pitch-mm`; the source; an explicitly given `--profile`. The default
   profile's pitch is never taken, since nothing ties it to foreign frames;
 - mask: `--mask NAME` or `--mask-cells FILE` (.npy, .png, .tif); the source's `mask_cells`; an
@@ -59,6 +62,7 @@ def _command(args: argparse.Namespace) -> int:
         mask=args.mask,
         mask_cells_file=args.mask_cells,
         mask_pitch_mm=args.mask_pitch_mm,
+        useq_file=args.useq,
     )
     summary = import_summary(run)
     if args.json:
@@ -92,6 +96,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=Path,
         metavar="FILE",
         help="CSV of gaps in mm, one per frame (a folder: rows of file name, gap)",
+    )
+    parser.add_argument(
+        "--useq",
+        type=Path,
+        metavar="FILE",
+        help="the MDASequence (useq-schema JSON) that took the stack: its z positions",
     )
     parser.add_argument("--pixel-pitch-mm", type=float, metavar="P", help="sensor pixel pitch")
     parser.add_argument("--flip-x", action="store_true", help="reverse the columns")

@@ -1,13 +1,17 @@
 """`zcam plan PROFILE`: a dry run of the acquisition plan; nothing is opened or moved.
 
 Prints every event (dark frames first, then the frames in the approach order), the soft-limit
-check and the duration estimate; `--json` gives the same as data.
+check and the duration estimate; `--json` gives the same as data. `--useq FILE` also writes the
+plan as a useq-schema MDASequence (JSON: z positions in µm, exposure in ms, zcam's own values
+under metadata.zcam) for pymmcore-plus and Micro-Manager tools (the `micromanager` extra).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
+from typing import Any
 
 
 def _command(args: argparse.Namespace) -> int:
@@ -18,6 +22,8 @@ def _command(args: argparse.Namespace) -> int:
     with problems_of(profile_source(args.profile)):
         plan = checked_plan(profile)
     summary = plan_summary(profile, plan)
+    if args.useq is not None:
+        summary["useq"] = str(write_useq(profile, plan, Path(args.useq)))
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
@@ -30,7 +36,23 @@ def _command(args: argparse.Namespace) -> int:
     low, high = plan.soft_limits_mm
     print(f"limits: ok, every target and approach inside [{low}, {high}] mm")
     print(f"estimate: {summary['estimate_s']:.2f} s for {len(plan.events)} events")
+    if args.useq is not None:
+        print(f"useq: MDASequence of {len(plan.frames)} z positions written to {summary['useq']}")
     return 0
+
+
+def write_useq(profile: Any, plan: Any, path: Path) -> Path:
+    """Write the plan's MDASequence to `path` (a new or replaced JSON file, written whole)."""
+    from zcam.config.errors import InputError
+    from zcam.config.files import write_json_atomic
+    from zcam.rig.plan import useq_sequence
+
+    if path.is_dir() or not path.parent.is_dir():
+        what = "is a folder" if path.is_dir() else f"folder {path.parent} does not exist"
+        raise InputError(f"--useq: {path}: {what}; expected a file to write (plan.json)")
+    sequence = useq_sequence(profile, plan)
+    write_json_atomic(path, json.loads(sequence.model_dump_json()))
+    return path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -42,4 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("profile", help="bundled profile name or path to a .toml file")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
+    parser.add_argument(
+        "--useq",
+        metavar="FILE",
+        help="also write the plan as a useq-schema MDASequence (JSON) for pymmcore-plus",
+    )
     parser.set_defaults(func=_command)

@@ -610,3 +610,64 @@ def read_source(source: Path, fmt: SourceFormat, mapping: Path | None = None) ->
         case SourceFormat.FOLDER:
             return read_frame_folder(source, folder_csv(source, mapping))
     raise InputError(f"{source}: unknown format {fmt}")
+
+
+# -- a pymmcore-plus MDA's z positions (useq-schema) -----------------------------------------
+
+MAX_SEQUENCE_BYTES = 16 * 2**20
+"""An MDASequence is a small JSON document; a bigger file is not one."""
+
+
+def read_useq_positions(path: Path, n_planes: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The stage readings (mm, by z index) and exposures (s, or None) of the z-stack that a
+    useq-schema MDASequence takes: the sequence a pymmcore-plus MDA ran (its JSON, as
+    `zcam plan --useq` writes or `MDASequence.model_dump_json()` gives).
+
+    pymmcore-plus's OMETiffWriter records no plane positions (only PhysicalSizeZ for a stepped
+    z plan), so an OME-TIFF it wrote gets its z positions from the sequence that took it. The
+    sequence must take one z-stack (no time points, positions or channels beyond one) of
+    `n_planes` planes with a z position each (µm, Micro-Manager's stage unit); the exposure is
+    the events' (ms), else the setup event's.
+    """
+    try:
+        import useq
+    except ModuleNotFoundError:
+        raise InputError(
+            f"--useq {path}: needs useq-schema, which is not installed here: "
+            "pip install 'zcam[micromanager]'"
+        ) from None
+    try:
+        if path.stat().st_size > MAX_SEQUENCE_BYTES:
+            raise InputError(f"--useq {path}: expected an MDASequence (JSON) of at most 16 MiB")
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"--useq {path}: cannot read as a text file ({exc})") from None
+    try:
+        sequence = useq.MDASequence.model_validate_json(text)
+    except ValueError as exc:
+        first = str(exc).splitlines()
+        detail = first[1] + ": " + first[2].strip() if len(first) > 2 else str(exc)
+        raise InputError(f"--useq {path}: not a useq-schema MDASequence ({detail})") from None
+    extra = {axis: size for axis, size in sequence.sizes.items() if axis != "z" and size > 1}
+    if extra:
+        raise InputError(
+            f"--useq {path}: expected one z-stack, got axes {dict(sequence.sizes)} (sizes > 1 "
+            f"besides z: {', '.join(extra)})"
+        )
+    events = list(sequence)
+    if len(events) != n_planes or any(e.z_pos is None for e in events):
+        raise InputError(
+            f"--useq {path}: expected {n_planes} events with a z position, one per plane of "
+            f"the source, got {len(events)} ({sum(e.z_pos is not None for e in events)} with one)"
+        )
+    stage_mm = np.full(n_planes, np.nan)
+    for event in events:
+        stage_mm[int(event.index.get("z", 0))] = float(event.z_pos) / 1000.0
+    setup_ms = sequence.setup.exposure if sequence.setup is not None else None
+    exposures_ms = [e.exposure if e.exposure is not None else setup_ms for e in events]
+    if any(ms is None for ms in exposures_ms):
+        return stage_mm, None
+    exposure_s = np.full(n_planes, np.nan)
+    for event, ms in zip(events, exposures_ms, strict=True):
+        exposure_s[int(event.index.get("z", 0))] = float(ms) / 1000.0
+    return stage_mm, exposure_s

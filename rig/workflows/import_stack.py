@@ -15,6 +15,7 @@ complete, after every source file has been hashed again and found unchanged.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import shutil
@@ -79,6 +80,7 @@ class ImportRequest:
     mask_name: str | None = None
     mask_cells_file: Path | None = None
     mask_pitch_mm: float | None = None
+    useq_file: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -111,9 +113,12 @@ def validate_request(request: ImportRequest) -> None:
         raise InputError("--mask-cells: expected --mask-pitch-mm P (the cell pitch in mm) with it")
     if request.mask_pitch_mm is not None and not (request.mask_name or request.mask_cells_file):
         raise InputError("--mask-pitch-mm: expected --mask NAME or --mask-cells FILE with it")
+    if request.useq_file is not None and request.gaps_file is not None:
+        raise InputError("--useq: give either --useq or --gaps-mm, not both")
     for option, path in (
         ("--gaps-mm", request.gaps_file),
         ("--mask-cells", request.mask_cells_file),
+        ("--useq", request.useq_file),
     ):
         if path is not None and not path.is_file():
             raise InputError(f"{option} {path}: no such file")
@@ -152,8 +157,9 @@ def _gaps_and_stage(
             return gaps, stack.stage_mm, origin
     elif stack.stage_mm is not None:
         gaps = np.asarray([geometry.gap_mm(float(s)) for s in stack.stage_mm])
-        check_gaps(gaps, len(stack.frames), f"{request.source}: PositionZ through the geometry")
-        return gaps, stack.stage_mm, "PositionZ through the profile geometry"
+        where = f"--useq {request.useq_file}" if request.useq_file else "PositionZ"
+        check_gaps(gaps, len(stack.frames), f"{request.source}: {where} through the geometry")
+        return gaps, stack.stage_mm, f"{where} through the profile geometry"
     else:
         raise InputError(
             f"{request.source}: no gaps in the source (no PositionZ on every plane); "
@@ -173,7 +179,8 @@ def check_complete(stack: SourceStack, request: ImportRequest) -> None:
         missing.append(
             "gaps (no npz key 'gaps_mm'): add it or give --gaps-mm FILE"
             if npz
-            else "gaps (no PositionZ on every plane): give --gaps-mm FILE"
+            else "gaps (no PositionZ on every plane): give --gaps-mm FILE, or --useq FILE "
+            "(the MDASequence that took it)"
         )
     if request.pixel_pitch_mm is None and stack.pixel_pitch_mm is None and not explicit_profile:
         where = "no npz key 'pixel_pitch_mm'" if npz else "none in the source"
@@ -379,6 +386,20 @@ def write_run(
         writer.close()
 
 
+def with_useq_positions(stack: SourceStack, request: ImportRequest) -> SourceStack:
+    """The stack with the z positions (and exposures) of `--useq`'s MDASequence, which take
+    the place of the source's own gaps and positions."""
+    if request.useq_file is None:
+        return stack
+    stage_mm, exposure_s = importers.read_useq_positions(request.useq_file, len(stack.frames))
+    return dataclasses.replace(
+        stack,
+        gaps_mm=None,
+        stage_mm=stage_mm,
+        exposure_s=exposure_s if exposure_s is not None else stack.exposure_s,
+    )
+
+
 def import_request(request: ImportRequest) -> None:
     """Import as `request` says (see the module docstring)."""
     validate_request(request)
@@ -387,8 +408,10 @@ def import_request(request: ImportRequest) -> None:
     paths = importers.source_files(request.source, fmt, mapping)
     if request.gaps_file is not None and fmt is not SourceFormat.FOLDER:
         paths.append(request.gaps_file)
+    if request.useq_file is not None:
+        paths.append(request.useq_file)
     before = importers.fingerprint(paths)
-    stack = importers.read_source(request.source, fmt, mapping)
+    stack = with_useq_positions(importers.read_source(request.source, fmt, mapping), request)
     check_complete(stack, request)
     resolved = resolve_stack(stack, request)
     pitch_mm, pitch_from = resolve_pixel_pitch(stack, request)
@@ -452,6 +475,7 @@ def import_stack(
     mask: str | None = None,
     mask_cells_file: str | Path | None = None,
     mask_pitch_mm: float | None = None,
+    useq_file: str | Path | None = None,
 ) -> Run:
     """Import a z-stack taken with other software into the new run folder `out`.
 
@@ -479,6 +503,9 @@ def import_stack(
         The mask's cells (.npy, .png, .tif); needs `mask_pitch_mm`.
     mask_pitch_mm
         The cell pitch of `mask` or `mask_cells_file`.
+    useq_file
+        The useq-schema MDASequence (JSON) that took the stack, for its z positions: a
+        pymmcore-plus MDA's OME-TIFF records none.
 
     Returns
     -------
@@ -497,6 +524,7 @@ def import_stack(
         mask_name=mask,
         mask_cells_file=None if mask_cells_file is None else Path(mask_cells_file),
         mask_pitch_mm=mask_pitch_mm,
+        useq_file=None if useq_file is None else Path(useq_file),
     )
     import_request(request)
     return open_run(out)
