@@ -19,6 +19,7 @@ import contextlib
 import itertools
 import json
 import os
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -582,3 +583,54 @@ def test_the_emulators_image_file_format_is_what_pylon_reads(tmp_path: Path) -> 
     stored = tifffile.imread(tmp_path / "f.tif")
     np.testing.assert_array_equal(stored, frame.astype(np.uint16) << 4)
     assert not list(tmp_path.glob(".f.tif.*"))  # written whole, then renamed
+
+
+# -- the bench template ----------------------------------------------------------------------
+
+FILLED = {
+    "pixel pitch": "0.00345",
+    "gap in mm": "5.0",
+    "serial port": '"/dev/ttyUSB0"',
+    "steps per mm": "800.0",
+    "[min, max]": "[0.5, 12.0]",
+    "positive or negative": '"positive"',
+    "once homed": "12.5",
+    "serial number": f'"{SERIAL}"',
+}
+
+
+def test_the_bench_template_lists_every_value_to_fill_in(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["config", "copy", "bench-basler", str(tmp_path / "rig.toml")]) == 0
+    assert cli.main(["config", "check", str(tmp_path / "rig.toml")]) == 2
+    missing = set(re.findall(r"rig\.toml: ([a-z_.]+):", capsys.readouterr().err))
+    assert missing == {
+        "sensor.pixel_pitch_mm",
+        "geometry.gap_at_stage_zero_mm",
+        "stage.port",
+        "stage.steps_per_mm",
+        "stage.soft_limits_mm",
+        "stage.home_direction",
+        "stage.home_position_mm",
+        "camera.serial_number",
+    }
+
+
+def test_the_bench_template_filled_in_opens_its_camera(tmp_path: Path) -> None:
+    from zcam.config.profile import PROFILE_DIR, parse_profile
+
+    text = (PROFILE_DIR / "bench-basler.toml").read_text(encoding="utf-8")
+    filled = re.sub(
+        r'"FILL IN:[^"]*"', lambda m: next(v for k, v in FILLED.items() if k in m.group(0)), text
+    )
+    filled = filled.replace("shape = [1080, 1440]", "shape = [48, 64]").replace(
+        "# roi_px = [0, 0, 1440, 1080]", "roi_px = [0, 0, 64, 48]"
+    )
+    profile = parse_profile(filled, source="rig.toml")
+    with open_camera(profile) as camera:
+        frame = camera.capture(raw=True)
+    assert frame.shape == (48, 64) and frame.dtype == np.uint16
+    whole = parse_profile(filled.replace("roi_px = [0, 0, 64, 48]", ""), source="rig.toml")
+    with pytest.raises(InputError, match=r"sensor.shape: \[48, 64\], but basler .* delivers "):
+        open_camera(whole).open()  # the emulator's whole sensor is 4096 × 4096

@@ -351,3 +351,33 @@ def test_open_camera_makes_the_micromanager_driver(tmp_path: Path) -> None:
         {"camera": {"kind": "micromanager", "config_file": str(cfg(tmp_path, CAMERA_CFG))}}
     )
     assert isinstance(open_camera(profile), MicroManagerCameraDriver)
+
+
+def test_a_frame_that_is_not_the_sensors_shape_is_refused(tmp_path: Path) -> None:
+    block = MicroManagerCamera(config_file=cfg(tmp_path, CAMERA_CFG))
+    camera = MicroManagerCameraDriver(block, SensorSettings(shape=(50, 64), bit_depth=16))
+    with pytest.raises(
+        InputError,
+        match=r"sensor.shape: \[50, 64\], but rig.cfg leaves camera "
+        r"'Camera' giving 48×64 frames",
+    ):
+        camera.open()
+
+
+def test_the_bench_template_lists_every_value_to_fill_in(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["config", "copy", "bench-micromanager", str(tmp_path / "rig.toml")]) == 0
+    assert cli.main(["config", "check", str(tmp_path / "rig.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "rig.toml: camera.config_file: fill in this bench value" in err
+    text = (tmp_path / "rig.toml").read_text(encoding="utf-8")
+    filled = text.replace(
+        '"FILL IN: path to your Micro-Manager .cfg"', f'"{cfg(tmp_path, CAMERA_CFG)}"'
+    )
+    filled = filled.replace("shape = [1080, 1440]", "shape = [48, 64]").replace(
+        "bit_depth = 12", "bit_depth = 16"
+    )
+    (tmp_path / "rig.toml").write_text(filled, encoding="utf-8")
+    assert cli.main(["config", "check", str(tmp_path / "rig.toml")]) == 2
+    assert "camera" not in capsys.readouterr().err  # what is left to fill in is the stage's

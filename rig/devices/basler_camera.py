@@ -8,7 +8,8 @@ interest (GenICam's Width/Height/OffsetX/OffsetY are in binned pixels, so the pr
 `roi_px`, in sensor pixels, is divided by the binning), the pixel format, gain, black level
 (automatic exposure and gain switched off), the trigger, and for pylon's camera emulator its
 image files. A pixel format the device does not offer is refused (`InputError`) naming the
-formats it offers, before the stage moves (the factory opens the camera before homing). A
+formats it offers, and so is a frame that is not `sensor.shape`, before the stage moves (the
+factory opens the camera before homing). A
 Mono8 frame is uint8; Mono10 to Mono16 are uint16 holding the format's bits, never reduced.
 
 Exposure is in seconds, set as ExposureTime (µs; ExposureTimeAbs on older GigE models) and
@@ -148,11 +149,13 @@ class BaslerCameraDriver(CameraBase):
         super().__init__(f"basler {chosen}", settings.frame_timeout_s)
         self.settings = settings
         self.pixel_format = settings.format_for(sensor)
+        self.sensor_shape = tuple(sensor.shape)
         self._camera: Any = None
         self._info: Any = None
         self._stream = 0
         self._restart = False
         self._reload_file = False
+        self._temperature: Any = None
 
     # -- open and configure --------------------------------------------------------------
 
@@ -163,11 +166,17 @@ class BaslerCameraDriver(CameraBase):
         self._camera = camera
         camera.Open()
         self._configure(camera)
+        self._temperature = self._node("DeviceTemperature")
         self._exposure_s = self._exposure_node().Value / _US_PER_S
         gain = self._node("Gain", "GainAbs")
         self._gain = float(gain.Value) if gain is not None else float("nan")
         self._start()
         rows, columns = int(camera.Height.Value), int(camera.Width.Value)
+        if (rows, columns) != self.sensor_shape:
+            raise InputError(
+                f"sensor.shape: {list(self.sensor_shape)}, but {self.name} delivers {rows}×{columns} "
+                "frames (rows × columns): set sensor.shape, or camera.roi_px and camera.binning"
+            )
         bit_depth = MONO_FORMATS[self.pixel_format]
         dtype = np.dtype(np.uint8 if bit_depth == 8 else np.uint16)
         return FrameFormat((rows, columns), dtype, bit_depth)
@@ -343,15 +352,14 @@ class BaslerCameraDriver(CameraBase):
             "block_id": block_id,
             "skipped_images": int(result.GetNumberOfSkippedImages()),
         }
-        temperature = self._node("DeviceTemperature")
-        if temperature is not None:
-            metadata["temperature_c"] = float(temperature.Value)
+        if self._temperature is not None:
+            metadata["temperature_c"] = float(self._temperature.Value)
         frame_id = (
             None
             if block_id >= _BLOCK_IDS_PER_STREAM
             else self._stream * _BLOCK_IDS_PER_STREAM + block_id
         )
-        return Grab(np.array(result.GetArray(), copy=True), frame_id, metadata)
+        return Grab(result.GetArray(), frame_id, metadata)  # GetArray copies the buffer
 
     def _do_grab(self, timeout_s: float) -> Grab | None:
         if self._restart or self._reload_file:

@@ -9,8 +9,9 @@ profile's `device` label, or the configuration's Core-Camera.
 
 Exposure, region of interest, binning and bit depth are what the configuration leaves: they come
 from MMCore (getExposure in ms, getROI, the Binning property, getImageBitDepth). The profile's
-`camera.binning` must agree with MMCore's, since it sets the pitch of the stored frames; a
-camera of more than one component (colour) or more than 16 bits is refused. MMCore's pixel size
+`camera.binning` must agree with MMCore's, since it sets the pitch of the stored frames, and the
+frame it gives must be `sensor.shape`; a camera of more than one component (colour) or more
+than 16 bits is refused. MMCore's pixel size
 (getPixelSizeUm, at the sample plane of a microscope) is recorded in `description`, not used.
 
 Frames: each is a one-image sequence acquisition (startSequenceAcquisition(1, 0, true)) begun
@@ -79,6 +80,7 @@ class MicroManagerCameraDriver(CameraBase):
             f"micromanager {settings.device or 'Core-Camera'}", settings.frame_timeout_s
         )
         self.settings = settings
+        self.sensor_shape = tuple(sensor.shape)
         self.core: Any = None
         self.label = ""
         self._lock = threading.Lock()
@@ -128,6 +130,11 @@ class MicroManagerCameraDriver(CameraBase):
             self._gain = float(core.getProperty(label, "Gain"))
         dtype = np.dtype(np.uint8 if bytes_per_pixel == 1 else np.uint16)
         shape = (int(core.getImageHeight()), int(core.getImageWidth()))
+        if shape != self.sensor_shape:
+            raise InputError(
+                f"sensor.shape: {list(self.sensor_shape)}, but {settings.config_file.name} leaves "
+                f"camera {label!r} giving {shape[0]}×{shape[1]} frames (rows × columns)"
+            )
         return FrameFormat(shape, dtype, int(core.getImageBitDepth()))
 
     def _do_close(self) -> None:
