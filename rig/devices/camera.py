@@ -301,7 +301,9 @@ class CameraBase(abc.ABC):
             return grab.pixels
         if self.averages_itself:
             mean = self._call("capture", self._do_average, n_average, self.frame_timeout_s)
-            return self._checked(mean, "capture", n_average, float_mean=True).pixels
+            checked = self._checked(mean, "capture", n_average, float_mean=True)
+            self._frame_metadata = [dict(checked.metadata)] if checked.metadata else []
+            return checked.pixels
         total = np.zeros(self.shape, dtype=np.float64)
         metadata: list[dict[str, Any]] = []
         for _ in range(n_average):

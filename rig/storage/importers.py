@@ -655,19 +655,20 @@ def read_useq_positions(path: Path, n_planes: int) -> tuple[np.ndarray, np.ndarr
             f"besides z: {', '.join(extra)})"
         )
     events = list(sequence)
-    if len(events) != n_planes or any(e.z_pos is None for e in events):
+    positions = [(int(e.index.get("z", 0)), e.z_pos) for e in events if e.z_pos is not None]
+    if len(events) != n_planes or len(positions) != n_planes:
         raise InputError(
             f"--useq {path}: expected {n_planes} events with a z position, one per plane of "
-            f"the source, got {len(events)} ({sum(e.z_pos is not None for e in events)} with one)"
+            f"the source, got {len(events)} ({len(positions)} with one)"
         )
     stage_mm = np.full(n_planes, np.nan)
-    for event in events:
-        stage_mm[int(event.index.get("z", 0))] = float(event.z_pos) / 1000.0
+    for z, z_um in positions:
+        stage_mm[z] = z_um / 1000.0
     setup_ms = sequence.setup.exposure if sequence.setup is not None else None
-    exposures_ms = [e.exposure if e.exposure is not None else setup_ms for e in events]
-    if any(ms is None for ms in exposures_ms):
-        return stage_mm, None
+    exposures = [(int(e.index.get("z", 0)), e.exposure or setup_ms) for e in events]
     exposure_s = np.full(n_planes, np.nan)
-    for event, ms in zip(events, exposures_ms, strict=True):
-        exposure_s[int(event.index.get("z", 0))] = float(ms) / 1000.0
+    for z, ms in exposures:
+        if ms is None:
+            return stage_mm, None
+        exposure_s[z] = ms / 1000.0
     return stage_mm, exposure_s
