@@ -14,6 +14,10 @@ The gap of an unflagged frame is measured, D_k = z_s·(M_k − 1); a flagged fra
 model's D0 + g·s_k. An ideal calibration (`ideal_calibration`) takes the run's gaps as exact
 and has no drift.
 
+The inputs name the mask the calibration was fitted on (`mask`, `mask_pitch_mm` and
+`mask_sha256`, a fingerprint of its cells); `check_fitted_mask` refuses the calibration for a
+run through another mask.
+
 The file is JSON with `schema` = "zcam.calibration" and `schema_version` (2 adds the
 lead-screw fields; a version 1 file reads as one whose period, if any, was held fixed: its
 `lead_mm` was in stage readings too); a reader refuses a newer version or another schema, and a
@@ -29,6 +33,7 @@ rule, relative to the working folder of the time) is kept as written.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -49,8 +54,10 @@ from zcam.calib.models import (
 from zcam.calib.preprocess import preprocess_stack
 from zcam.calib.register import StackRegistration, register_frames
 from zcam.calib.template import DiffractionTemplates, Template
+from zcam.config.arguments import as_path, checked_bool
 from zcam.config.errors import InputError
 from zcam.config.files import software_version, write_json_atomic
+from zcam.config.names import setting
 from zcam.recon.masks import Mask
 
 SCHEMA = "zcam.calibration"
@@ -60,6 +67,46 @@ MAX_FILE_BYTES = 256 * 2**20
 """The largest calibration file read: 10⁵ positions take about 30 MB."""
 RUN_PATH_KEYS = ("run", "second_run")
 """The inputs that name run folders, stored relative to the calibration file's folder."""
+
+
+def mask_sha256(mask: Mask) -> str:
+    """A fingerprint of a mask's cells (shape and float64 values), whatever its name."""
+    digest = hashlib.sha256(np.asarray(mask.shape, dtype=np.int64).tobytes())
+    digest.update(np.ascontiguousarray(mask.cells, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def mask_inputs(mask: Mask) -> dict[str, Any]:
+    """What a calibration records of the mask it was fitted on: name, pitch, fingerprint."""
+    return {"mask": mask.name, "mask_pitch_mm": mask.pitch_mm, "mask_sha256": mask_sha256(mask)}
+
+
+def check_fitted_mask(calibration: Calibration, mask: Mask, where: str, source: str) -> None:
+    """Refuse a calibration fitted on another mask than `mask` (a run's, named `where`).
+
+    The fingerprints decide where the calibration has one; a calibration written before them
+    is compared by name (a named mask's, not a file's) and pitch; one that records no mask (an
+    ideal calibration made outside `zcam calibrate`) is not checked.
+    """
+    inputs = calibration.inputs
+    name, pitch_mm = inputs.get("mask"), inputs.get("mask_pitch_mm")
+    if not isinstance(name, str):
+        return
+    fingerprint = inputs.get("mask_sha256")
+    if isinstance(fingerprint, str):
+        same = fingerprint == mask_sha256(mask)
+    else:
+        same = Path(name).suffix != "" or name == mask.name
+    if isinstance(pitch_mm, int | float) and not math.isclose(
+        pitch_mm, mask.pitch_mm, rel_tol=1e-9
+    ):
+        same = False
+    if not same:
+        raise InputError(
+            f"{where}: mask {mask.name} ({mask.pitch_mm} mm cells) is not the mask the "
+            f"calibration {source} was fitted on, {name} ({pitch_mm} mm cells); calibrate with a "
+            "point-source run through this mask"
+        )
 
 
 def _relative_to(folder: Path, path_text: str) -> str:
@@ -225,9 +272,23 @@ class Calibration:
             software_version=str(data.get("software_version", "unknown")),
         )
 
-    def write(self, path: str | Path) -> None:
-        """Write `calibration.json`, its run paths relative to its folder."""
-        path = Path(path)
+    def write(self, path: str | Path, *, overwrite: bool = False) -> Path:
+        """Write `calibration.json`, its run paths relative to its folder; return its path.
+
+        An existing file is refused unless `overwrite` (reconstructions may refer to it), and
+        so is a path whose folder does not exist; the file appears whole or not at all.
+        """
+        path = as_path("path", path, "a calibration file name")
+        overwrite = checked_bool("overwrite", overwrite)
+        if path.is_dir():
+            raise InputError(f"{path}: expected a calibration file name, got a folder")
+        if path.exists() and not overwrite:
+            raise InputError(
+                f"{path}: already exists (reconstructions may refer to it); choose another name "
+                f"or {setting('overwrite')}"
+            )
+        if not path.absolute().parent.is_dir():
+            raise InputError(f"{path}: the folder {path.absolute().parent} does not exist")
         data = self.to_dict()
         data["inputs"] = {
             key: _relative_to(path.parent, value)
@@ -235,12 +296,18 @@ class Calibration:
             else value
             for key, value in data["inputs"].items()
         }
-        write_json_atomic(path, data)
+        try:
+            write_json_atomic(path, data)
+        except OSError as exc:
+            raise InputError(
+                f"{path}: cannot write the calibration ({exc.strerror or exc})"
+            ) from None
+        return path
 
     @classmethod
     def read(cls, path: str | Path) -> Calibration:
         """Read a `calibration.json`, refusing another schema or a newer version."""
-        path = Path(path)
+        path = as_path("path", path, "a calibration file")
         try:
             if path.stat().st_size > MAX_FILE_BYTES:
                 raise InputError(
@@ -427,8 +494,7 @@ def calibrate(
         inputs={
             "source_depth_mm": stack.source_depth_mm,
             "second_source_depth_mm": None if second is None else second.source_depth_mm,
-            "mask": mask.name,
-            "mask_pitch_mm": mask.pitch_mm,
+            **mask_inputs(mask),
             "wavelength_mm": wavelength_mm,
             "drift_degree": drift_degree,
             "lead_mm": lead_mm,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from zcam.config.base import (
     Bool,
@@ -71,12 +71,30 @@ class OpenCVCamera(Settings):
 
 
 class SimCamera(Settings):
-    """The virtual camera: renders the simulated scene at the emulated stage's true position."""
+    """The virtual camera: renders the simulated scene at the emulated stage's true position.
+
+    A key that only the OpenCV camera has (`source`, `backend`, …, left in when a bench
+    profile's `kind` is changed to "sim") is refused as one, not as a misspelling.
+    """
 
     kind: Literal["sim"] = "sim"
     frame_timeout_s: PositiveSeconds = 2.0
     discard_frames: Annotated[NonNegativeInt, Field(le=100)] = 0
     gain: NonNegativeFloat = 1.0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_opencv_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            opencv_only = set(OpenCVCamera.model_fields) - set(cls.model_fields)
+            keys = [key for key in data if key in opencv_only]
+            if keys:
+                raise ValueError(
+                    f"{', '.join(keys)}: {'keys' if len(keys) > 1 else 'a key'} of the OpenCV "
+                    'camera (kind = "opencv"); the virtual camera (kind = "sim") has none: remove '
+                    f'{"them" if len(keys) > 1 else "it"}, or set kind = "opencv"'
+                )
+        return data
 
 
 CameraSettings = Annotated[OpenCVCamera | SimCamera, Field(discriminator="kind")]

@@ -27,6 +27,7 @@ from typing import Any
 import pydantic
 from pydantic import model_validator
 
+from zcam.config.arguments import as_path
 from zcam.config.base import Settings, Text
 from zcam.config.camera import CameraSettings, SimCamera
 from zcam.config.errors import InputError
@@ -137,7 +138,9 @@ def load_profile(name_or_path: str | Path) -> Profile:
 
     Relative paths in it resolve against the profile file's folder.
     """
-    path = resolve_profile_path(name_or_path)
+    path = resolve_profile_path(
+        as_path("name_or_path", name_or_path, "a bundled profile's name or a profile file")
+    )
     text = read_profile_text(path)
     return parse_profile(text, source=path.name, base_dir=path.parent)
 

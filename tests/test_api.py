@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import shutil
@@ -167,17 +168,55 @@ def test_open_volume_names_a_folder_that_is_not_one(tmp_path):
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"solver": "admm"}, "solver: expected one of tikhonov, fista, tv"),
-        ({"iterations": 0}, "iterations: expected ≥ 1"),
-        ({"lambda_rel": float("nan")}, "lambda_rel: expected a finite value > 0"),
-        ({"model": "exact"}, "model: expected one of"),
-        ({"kernel": "measured"}, "kernel: expected one of mask, psf"),
-        ({"depth_range_mm": (10.0, 5.0)}, "depth_range_mm: expected 0 < near < far"),
+        ({"solver": "admm"}, "solver: expected 'tikhonov', 'fista' or 'tv', got 'admm'"),
+        ({"iterations": 0}, "iterations: expected greater than 0, got 0"),
+        ({"iterations": 2.5}, "iterations: expected an integer, got 2.5"),
+        ({"lambda_rel": float("nan")}, "lambda_rel: expected a finite number, got nan"),
+        ({"lambda_rel": "0.01"}, "lambda_rel: expected a number, got '0.01'"),
+        ({"model": "exact"}, "model: expected 'sensor' or 'resampled', got 'exact'"),
+        ({"kernel": "measured"}, "kernel: expected 'mask' or 'psf', got 'measured'"),
+        ({"depth_range_mm": (10.0, 5.0)}, "depth_range_mm: expected 0 < near < far, got 10.0 5.0"),
+        ({"depth_range_mm": 5}, "depth_range_mm: expected (near, far) depths in mm"),
+        ({"binning": 2.0}, "binning: expected an integer, got 2.0"),
+        ({"roi_px": (0, 0, 8)}, "roi_px: expected (x, y, width, height) in whole pixels"),
+        ({"scene_margin": "wide"}, "scene_margin: expected 'auto' or a whole number"),
+        ({"planes": 3}, "planes: expected 'all', 'farthest' or a list of frame indices, got 3"),
+        ({"progress": "yes"}, "progress: expected True or False, got 'yes'"),
+        ({"allow_damaged": 1}, "allow_damaged: expected True or False, got 1"),
     ],
 )
 def test_reconstruct_names_a_bad_keyword_before_reading_anything(tmp_path, kwargs, message):
-    with pytest.raises(zcam.InputError, match=re.escape(message)):
+    with pytest.raises(zcam.InputError, match=re.escape(message)) as raised:
         zcam.reconstruct(tmp_path / "no-run", tmp_path / "no.json", **kwargs)
+    assert len(str(raised.value).splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: zcam.open_run(5), "path: expected a run folder (a str or a pathlib.Path), got 5"),
+        (lambda: zcam.open_volume(None), "folder: expected a volume folder"),
+        (lambda: zcam.load_profile(3.0), "name_or_path: expected a bundled profile's name"),
+        (lambda: zcam.acquire("sim", 5), "out: expected a path"),
+        (lambda: zcam.acquire(["sim"], "run"), "profile: expected a Profile, a bundled"),
+        (lambda: zcam.acquire("sim", "run", home="no"), "home: expected True or False"),
+        (lambda: zcam.reconstruct(5, "c.json"), "run: expected a Run or a run folder"),
+        (lambda: zcam.calibrate(7), "run_or_runs: expected a run (a Run or its folder)"),
+        (lambda: zcam.import_stack(b"s.tif", "run"), "source: expected a path"),
+        (
+            lambda: zcam.import_stack("s.tif", "run", pixel_pitch_mm="0.01"),
+            "pixel_pitch_mm: expected a number, got '0.01'",
+        ),
+        (lambda: zcam.import_stack("s.tif", "run", flip_x=1), "flip_x: expected True or False"),
+        (lambda: zcam.Calibration.read(5), "path: expected a calibration file"),
+    ],
+)
+def test_a_wrong_type_is_one_line_naming_the_parameter(tmp_path, monkeypatch, call, message):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(zcam.InputError, match=re.escape(message)) as raised:
+        call()
+    assert len(str(raised.value).splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize(
@@ -188,6 +227,10 @@ def test_reconstruct_names_a_bad_keyword_before_reading_anything(tmp_path, kwarg
         (["a"], {"source_depth_mm": -5.0}, "source_depth_mm[0]: expected a finite value > 0"),
         (["a"], {"drift_degree": -1}, "drift_degree: expected 0 or more"),
         (["a"], {"wavelength_nm": 0.0}, "wavelength_nm: expected a finite value > 0"),
+        (["a"], {"source_depth_mm": "100"}, "source_depth_mm: expected a source depth in mm, or"),
+        (["a"], {"drift_degree": 2.5}, "drift_degree: expected an integer, got 2.5"),
+        (["a"], {"ideal": "yes"}, "ideal: expected True or False, got 'yes'"),
+        (["a"], {"lead_mm": "5"}, "lead_mm: expected a number, got '5'"),
     ],
 )
 def test_calibrate_names_a_bad_argument(tmp_path, runs, kwargs, message):
@@ -215,3 +258,87 @@ def test_the_figures_slice_through_the_brightest_voxel_and_cover_every_depth(tmp
     assert [k for slab in slabs for k in slab] == list(range(40)) and len(slabs) == 12
     assert {len(slab) for slab in slabs} == {3, 4}
     assert slice_positions(volume[:5], 12)[1] == [range(k, k + 1) for k in range(5)]
+
+
+SMALL_SHAPE = (24, 32)
+
+
+def _small_run(path: Path) -> Path:
+    """A completed run of six random 12-bit frames and a dark, written with `RunWriter`."""
+    from zcam.config.profile import validate_profile
+    from zcam.rig.plan import checked_plan
+    from zcam.rig.storage.runs import RunWriter
+
+    profile = validate_profile(
+        {
+            "sensor": {"shape": list(SMALL_SHAPE), "pixel_pitch_mm": 0.02},
+            "mask": {"kind": "mseq", "order": 5, "pitch_mm": 0.03},
+            "plan": {"gap_near_mm": 5.0, "gap_far_mm": 10.0, "n_positions": 6, "n_dark": 1},
+            "stage": {"kind": "grbl", "soft_limits_mm": [4.0, 11.0]},
+            "recon": {"depth_near_mm": 20.0, "depth_far_mm": 60.0, "scene_margin": 0},
+        }
+    )
+    plan = checked_plan(profile)
+    writer = RunWriter.create(path, profile, plan, SMALL_SHAPE, np.uint16)
+    rng = np.random.default_rng(5)
+    for event in plan.events:
+        frame = rng.integers(100, 4000, SMALL_SHAPE, dtype=np.uint16)
+        writer.write_frame(event, frame, {"readback_mm": event.target_mm})
+    writer.end_session("completed")
+    writer.close()
+    return path
+
+
+def _ideal(run_dir: Path) -> zcam.Calibration:
+    from zcam.calib.record import ideal_calibration
+
+    run = zcam.open_run(run_dir)
+    return ideal_calibration(run.stage_mm, run.gaps_mm, 0.02, SMALL_SHAPE)
+
+
+def test_messages_to_a_python_caller_name_parameters_not_flags(tmp_path):
+    from zcam.rig.workflows.reconstruct import check_memory, prepare
+
+    run_dir = _small_run(tmp_path / "run")
+    calibration = _ideal(run_dir)
+    setup = prepare(run_dir, calibration)
+    with pytest.raises(zcam.InputError, match=r"free: try binning=2$"):
+        check_memory(setup, available_bytes=setup.estimate.peak_bytes - 1)
+    with pytest.raises(zcam.InputError) as taken:
+        zcam.acquire("sim", run_dir)
+    assert "choose a new out or add resume=True" in str(taken.value)
+    (run_dir / "frames.zarr" / "c" / "2" / "0" / "0").unlink()
+    with pytest.raises(zcam.InputError) as damaged:
+        zcam.reconstruct(run_dir, calibration, iterations=1, progress=False)
+    assert "frame 2 (missing chunk" in str(damaged.value)
+    assert "allow_damaged=True skips them" in str(damaged.value)
+    for message in (taken.value, damaged.value):
+        assert "--" not in str(message), message
+
+
+def test_progress_shows_a_bar_where_stderr_is_not_a_terminal(tmp_path, capfd):
+    run_dir = _small_run(tmp_path / "run")
+    calibration = _ideal(run_dir)
+    zcam.reconstruct(run_dir, calibration, solver="fista", iterations=3, progress=False)
+    assert "3/3" not in capfd.readouterr().err
+    zcam.reconstruct(run_dir, calibration, solver="fista", iterations=3, progress=True)
+    bar = capfd.readouterr().err
+    assert "100%" in bar and "3/3" in bar, bar
+
+
+def test_calibration_write_refuses_an_existing_file_and_a_missing_folder(tmp_path):
+    calibration = _ideal(_small_run(tmp_path / "run"))
+    path = tmp_path / "calibration.json"
+    assert calibration.write(path) == path
+    written = path.read_bytes()
+    with pytest.raises(zcam.InputError, match=r"already exists.*or overwrite=True$"):
+        calibration.write(path)
+    assert path.read_bytes() == written
+    with pytest.raises(zcam.InputError, match=r"the folder .*nowhere does not exist"):
+        calibration.write(tmp_path / "nowhere" / "calibration.json")
+    with pytest.raises(zcam.InputError, match=r"overwrite: expected True or False, got 'yes'"):
+        calibration.write(path, overwrite="yes")
+    second = dataclasses.replace(calibration, inputs={"note": "the second"})
+    second.write(path, overwrite=True)
+    assert zcam.Calibration.read(path).inputs == {"note": "the second"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calibration.json", "run"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -10,7 +11,7 @@ import sys
 import pytest
 
 from zcam.config.errors import InputError
-from zcam.rig.cli import main
+from zcam.rig.cli import COMMANDS, main
 from zcam.rig.errors import StageTimeout
 
 
@@ -158,3 +159,108 @@ def test_config_show_of_a_template_shows_it_with_its_fill_in_values(name):
     lines = checked.stderr.strip().splitlines()
     assert checked.returncode == 2 and len(lines) == placeholders > 0
     assert all("fill in this bench value" in line for line in lines), lines
+
+
+def _refusal(capsys, argv: list[str]) -> str:
+    """The one stderr line of a command line that argparse refuses (exit 2)."""
+    with pytest.raises(SystemExit) as refused:
+        main(argv)
+    assert refused.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_json_after_a_command_without_it_is_refused_like_before_it(tmp_path, capsys):
+    target = tmp_path / "rig.toml"
+    line = _refusal(capsys, ["config", "copy", "sim", str(target), "--json"])
+    assert line.startswith("zcam config copy: --json: this command has no machine-readable")
+    assert not target.exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["reconstruct", "r", "--calibraton", "c.json"],
+            "option --calibraton; did you mean --calibration?",
+        ),
+        (
+            ["reconstruct", "r", "--calib", "c.json", "--out", "v"],
+            "option --calib; did you mean --calibration?",
+        ),
+        (["acquire", "sim", "--out", "r", "--hom"], "option --hom; did you mean --home?"),
+        (["-v"], "zcam: unrecognized option -v; did you mean --version?"),
+        (["config", "show", "sim", "--jsn"], "option --jsn; did you mean --json?"),
+    ],
+)
+def test_an_unknown_or_abbreviated_option_is_named_with_its_close_match(capsys, argv, message):
+    assert message in _refusal(capsys, argv)
+
+
+def test_no_parser_accepts_abbreviations():
+    from zcam.rig.cli import build_parser
+
+    parsers = [build_parser()]
+    for parser in parsers:
+        assert parser.allow_abbrev is False, parser.prog
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                parsers.extend(action.choices.values())
+    assert len(parsers) > len(COMMANDS)
+
+
+def test_option_values_and_negative_numbers_are_not_taken_for_options(tmp_path, capsys):
+    from zcam.rig.cli import build_parser
+
+    args = build_parser().parse_args(
+        [
+            "reconstruct",
+            "r",
+            "--calibration=c.json",
+            "--depth-range-mm",
+            "-1",
+            "5",
+            "--lambda",
+            "-2",
+        ]
+    )
+    assert (args.calibration.name, args.depth_range_mm, args.lambda_rel) == (
+        "c.json",
+        [-1.0, 5.0],
+        "-2",
+    )
+
+
+def test_analyze_refuses_an_existing_out_unless_overwrite(tmp_path, capsys):
+    out = tmp_path / "analysis"
+    out.mkdir()
+    (out / "notes.txt").write_text("kept")
+    assert main(["analyze", "--mask", "pinhole", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"zcam: --out {out}: already exists; choose another folder or add --overwrite to replace it"
+    ]
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+@pytest.mark.slow
+def test_analyze_overwrite_replaces_the_folder_once_the_new_one_is_complete(tmp_path, monkeypatch):
+    monkeypatch.setenv("ZCAM_CACHE_DIR", str(tmp_path / "cache"))
+    profile = tmp_path / "small.toml"
+    profile.write_text(
+        "[sensor]\npixel_pitch_mm = 0.0768\nshape = [24, 32]\n"
+        "[plan]\ngap_near_mm = 5.0\ngap_far_mm = 10.0\nn_positions = 12\n",
+        encoding="utf-8",
+    )
+    out = tmp_path / "analysis"
+    out.mkdir()
+    (out / "old.txt").write_text("from an earlier analysis")
+    argv = ["-q", "analyze", "--profile", str(profile), "--mask", "pinhole", "--out", str(out)]
+    assert main([*argv, "--overwrite"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "analysis.json",
+        "pinhole_fig3.png",
+        "pinhole_fig4.png",
+    ]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["analysis", "cache", "small.toml"]

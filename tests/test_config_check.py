@@ -352,3 +352,23 @@ def test_a_url_port_is_allowed_when_the_profile_says_so(capsys, tmp_path):
     code, lines = check(capsys, tmp_path, text)
     assert code == 0, lines
     assert load_profile(tmp_path / "rig.toml").stage.port == "socket://localhost:7777"
+
+
+@pytest.mark.parametrize(
+    ("keys", "message"),
+    [
+        (
+            'source = "frame_%03d.png"\n',
+            'camera.source: a key of the OpenCV camera (kind = "opencv")',
+        ),
+        (
+            'source = 0\nbackend = "v4l2"\nexposure_unit = "seconds"\n',
+            "camera: source, backend, exposure_unit: keys of the OpenCV camera",
+        ),
+    ],
+)
+def test_the_sim_camera_with_opencv_keys_left_in_says_whose_keys_they_are(
+    capsys, tmp_path, keys, message
+):
+    line = refused(capsys, tmp_path, f'[camera]\nkind = "sim"\n{keys}', message)
+    assert "spelling" not in line and 'set kind = "opencv"' in line

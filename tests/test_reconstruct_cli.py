@@ -15,6 +15,7 @@ import pytest
 import scipy.fft
 import zarr
 
+from zcam.config.errors import InputError
 from zcam.recon.evaluate import locate_points
 from zcam.recon.grids import Axis, SceneGrid, inverse_gaps_mm
 from zcam.recon.masks import mask_from_name
@@ -496,3 +497,72 @@ def _no_outcome():
     from zcam.rig.workflows.sweep import SweepOutcome
 
     return SweepOutcome([], {"tasks": []})
+
+
+def test_a_calibration_fitted_on_another_mask_is_refused_naming_both(stack, capsys):
+    argv = ["-q", "import", str(stack / "stack.npz"), "--out", str(stack / "other-mask")]
+    assert zcam([*argv, "--mask", "mseq-2-6", "--mask-pitch-mm", "0.08"]) == 0
+    argv = [
+        "-q",
+        "reconstruct",
+        str(stack / "other-mask"),
+        "--calibration",
+        str(stack / "cal.json"),
+    ]
+    assert zcam([*argv, "--out", str(stack / "mismatch")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "mask mseq-2-6 (0.08 mm cells)" in err[0] and "fitted on, mseq-2-5 (0.08 mm" in err[0]
+    assert str(stack / "cal.json") in err[0]
+    assert not (stack / "mismatch").exists()
+
+
+def test_gaps_beyond_the_calibrated_range_warn_and_the_summary_records_it(stack, capsys):
+    from zcam.calib.record import Calibration, ideal_calibration
+
+    run = open_run(stack / "run")
+    full = Calibration.read(stack / "cal.json")
+    middle = slice(3, 9)
+    part = ideal_calibration(
+        run.stage_mm[middle], run.gaps_mm[middle], PITCH_MM, (48, 64), inputs=full.inputs
+    )
+    part.write(stack / "middle.json")
+    fitted = f"{run.gaps_mm[3]:.3f}–{run.gaps_mm[8]:.3f} mm"
+    for calibration, out in (("middle.json", "beyond"), ("cal.json", "within")):
+        argv = ["reconstruct", str(stack / "run"), "--calibration", str(stack / calibration)]
+        argv += ["--out", str(stack / out), "--iters", "1", "--scene-margin", "0"]
+        assert zcam([*argv, "--depth-range-mm", "10", "25"]) == 0
+        err = capsys.readouterr().err
+        summary = json.loads((stack / out / "summary.json").read_text())
+        files = ", ".join(sorted(p.name for p in (stack / out).iterdir()))
+        assert f"zcam: wrote {stack / out}: {files}" in err.splitlines()
+        assert "slices.png" in files
+        if out == "within":
+            assert summary["warnings"] == [] and "warning" not in err
+            continue
+        (warning,) = summary["warnings"]
+        assert f"reach beyond the {fitted} the calibration" in warning
+        assert f"gaps {run.gaps_mm[0]:.3f}–{run.gaps_mm[-1]:.3f} mm" in warning
+        assert f"zcam: warning: {warning}" in err.splitlines()
+
+
+def test_the_fitted_mask_is_checked_by_fingerprint_or_by_the_name_an_older_file_gives(stack):
+    import dataclasses
+
+    from zcam.calib.record import Calibration, check_fitted_mask, mask_inputs
+
+    base = Calibration.read(stack / "cal.json")
+    mseq8, mseq7 = mask_from_name("mseq-2-8", 0.03), mask_from_name("mseq-2-7", 0.03)
+    measured = dataclasses.replace(base, inputs=mask_inputs(mseq8))
+    check_fitted_mask(measured, mask_from_name("mseq-2-8", 0.03), "run", "cal.json")
+    with pytest.raises(InputError, match=r"^run: mask mseq-2-7 .*cal.json was fitted on, mseq-2-8"):
+        check_fitted_mask(measured, mseq7, "run", "cal.json")
+    with pytest.raises(InputError, match=r"mseq-2-8 \(0.04 mm cells\) is not .* \(0.03 mm cells\)"):
+        check_fitted_mask(measured, mask_from_name("mseq-2-8", 0.04), "run", "cal.json")
+    renamed = dataclasses.replace(mseq8, name="mask_cells.tif")
+    check_fitted_mask(measured, renamed, "run", "cal.json")  # the same cells, imported as a file
+    older = dataclasses.replace(base, inputs={"mask": "mseq-2-8", "mask_pitch_mm": 0.03})
+    check_fitted_mask(older, mseq8, "run", "cal.json")
+    with pytest.raises(InputError, match=r"mask mseq-2-7 .* fitted on, mseq-2-8"):
+        check_fitted_mask(older, mseq7, "run", "cal.json")
+    check_fitted_mask(dataclasses.replace(base, inputs={}), mseq7, "run", "cal.json")

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import difflib
 import importlib
 import logging
 import os
+import re
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
@@ -25,6 +27,7 @@ from typing import Any, NoReturn
 
 from zcam.config.errors import InputError
 from zcam.config.files import software_version
+from zcam.config.names import command_line_names
 from zcam.rig.errors import AcquisitionStopped, ExitCode, PortBusy, RigError, exit_code
 
 COMMANDS = (
@@ -46,10 +49,29 @@ COMMANDS = (
 """Command modules of this package, in the order of `zcam --help`."""
 
 
+FLAGS = {
+    "binning": "--bin",
+    "roi_px": "--roi",
+    "iterations": "--iters",
+    "lambda_rel": "--lambda",
+    "gaps_mm_file": "--gaps-mm",
+    "mask_cells_file": "--mask-cells",
+}
+"""The Python parameters whose flag is not `--` and the name with dashes
+(`zcam.config.arguments.command_line_names`)."""
+
+
 class _Parser(argparse.ArgumentParser):
-    """Every (sub)command parser: exit 2 on a usage error; `-q` accepted at any level."""
+    """Every (sub)command parser: exit 2 on a usage error; `-q` accepted at any level; no
+    abbreviated options (one that becomes ambiguous later would silently change meaning).
+
+    An option the command does not have is refused before anything else is said about the
+    command line, naming it and the close match (`--calibraton`: did you mean
+    `--calibration`?); `--json` after a command that has no machine-readable output says so.
+    """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)
         self.add_argument(
             "-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bars"
@@ -57,6 +79,50 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(ExitCode.INPUT, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        words = [str(word) for word in (sys.argv[1:] if args is None else args)]
+        self._refuse_unknown_options(words)
+        return super().parse_known_args(words, namespace)
+
+    def _refuse_unknown_options(self, words: list[str]) -> None:
+        """Refuse the first option in `words` that this parser does not have. A parser with
+        subcommands looks only at the words before its first positional one (the rest are
+        its subcommand's)."""
+        commands = any(isinstance(a, argparse._SubParsersAction) for a in self._actions)
+        skip = 0
+        for word in words:
+            if skip:
+                skip -= 1
+                continue
+            if word == "--":
+                return
+            if not word.startswith("-") or _NUMBER.match(word):
+                if commands:
+                    return
+                continue
+            name = word.split("=", 1)[0]
+            action = self._option_string_actions.get(name)
+            if action is None:
+                self.error(self._unknown(name))
+            if "=" not in word and isinstance(action.nargs, int | None) and action.nargs != 0:
+                skip = action.nargs or 1
+
+    def _unknown(self, name: str) -> str:
+        if name == "--json":
+            return "--json: this command has no machine-readable output"
+        options = sorted(o for o in self._option_string_actions if o.startswith("--"))
+        if name.startswith("--"):
+            close = difflib.get_close_matches(name, options, n=1, cutoff=0.6)
+        else:
+            close = [o for o in options if o.startswith("-" + name)][:1]
+        suggestion = f"; did you mean {close[0]}?" if close else ""
+        return f"unrecognized option {name}{suggestion}"
+
+
+_NUMBER = re.compile(r"^-\.?\d")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -147,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--json: `zcam {' '.join(words)}` has no machine-readable output")
         args.json = True
     debug = bool(os.environ.get("ZCAM_DEBUG"))
-    with _messages(bool(args.quiet), debug):
+    with _messages(bool(args.quiet), debug), command_line_names(FLAGS):
         try:
             return int(args.func(args) or ExitCode.OK)
         except BrokenPipeError:

@@ -8,15 +8,16 @@ uniform in 1/gap, scene depths 5–10 mm), and the masks the paper's. Masks are 
 `zcam.recon.masks.mask_from_name`, optionally with a pitch: `mseq-2-4@0.1`.
 
 A one-line summary per mask (or analysis.json with `--json`) goes to stdout, progress (the
-`zcam.recon.analysis` logger) to stderr unless `-q`. An `--out` folder this command created is removed again when the analysis
-fails or is interrupted.
+`zcam.recon.analysis` logger) to stderr unless `-q`. `--out` must not exist unless `--overwrite`; the
+folder is built beside it and moved into place once complete (`zcam.rig.storage.outputs`), so a
+failure or an interrupt leaves no folder, or the old one as it was.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
+import shutil
 
 from zcam.config.errors import InputError
 
@@ -28,9 +29,9 @@ def _command(args: argparse.Namespace) -> int:
         raise InputError(f"--planes: expected K ≥ 1, got {args.planes}")
     if not 0 < args.noise_floor < 1:
         raise InputError(f"--noise-floor: expected 0 < value < 1, got {args.noise_floor}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: expected an output folder, got a file")
+    from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
+
+    out = check_output_folder(args.out, overwrite=args.overwrite)
 
     from zcam.config.profile import Profile, load_profile
     from zcam.recon import analysis
@@ -58,7 +59,13 @@ def _command(args: argparse.Namespace) -> int:
         planes=args.planes,
         noise_floor=args.noise_floor,
     )
-    results.write(out)
+    staging = staging_folder(out)
+    try:
+        results.write(staging)
+        move_into_place(staging, out, overwrite=args.overwrite)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     summary = results.summary
     print(json.dumps(summary, indent=2) if args.json else analysis.format_summary(summary))
     return 0
@@ -98,7 +105,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="use the fall-off kernel m(α/σ)/σ² (default: m(α/σ), the paper's Eq. 7)",
     )
-    parser.add_argument("--out", required=True, help="output folder (required)")
+    parser.add_argument(
+        "--out", required=True, help="output folder (required; must not exist, unless --overwrite)"
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out, only once the new analysis is complete (default: refuse "
+        "an existing one)",
+    )
     parser.add_argument(
         "--json",
         action="store_true",

@@ -179,6 +179,7 @@ def _dry_run(args: argparse.Namespace, settings: list[dict[str, Any]]) -> int:
 
 
 def _single(args: argparse.Namespace, setting: dict[str, Any]) -> int:
+    from zcam.rig.cli.acquire import show_progress
     from zcam.rig.workflows.reconstruct import check_memory, execute, prepare
 
     setup = prepare(
@@ -190,10 +191,10 @@ def _single(args: argparse.Namespace, setting: dict[str, Any]) -> int:
     )
     log.info("estimate: %s", setup.estimate.describe())
     check_memory(setup)
-    result = execute(setup, progress=not getattr(args, "quiet", False))
+    result = execute(setup, progress=show_progress(args))
     result.write(args.out, overwrite=args.overwrite)
     summary = {**result.summary, "out": str(args.out)}
-    log.info("wrote %s/volume.zarr, projections.png, summary.json", args.out)
+    log.info("wrote %s: %s", args.out, ", ".join(sorted(p.name for p in args.out.iterdir())))
     if args.json:
         brief = {k: v for k, v in summary.items() if k != "history"}
         brief["final_objective"] = summary["history"]["objective"][-1]

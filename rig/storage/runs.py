@@ -71,8 +71,10 @@ import numpy.typing as npt
 import zarr
 import zarr.codecs
 
+from zcam.config.arguments import as_path
 from zcam.config.errors import InputError
 from zcam.config.files import fsync_path, software_version
+from zcam.config.names import option, setting
 from zcam.config.profile import Profile, validate_profile
 from zcam.rig.errors import DamagedRun, InvalidFrame, StorageError
 from zcam.rig.plan import CheckedPlan, Event
@@ -551,7 +553,7 @@ class Run:
         return DamagedRun(
             f"{self.path}: {len(damage)} of {planned} planned frames cannot be used: "
             f"{describe_damage(damage)}; `zcam inspect {self.path}` lists them, "
-            "--allow-damaged skips them",
+            f"{setting('allow_damaged')} skips them",
             [str(d) for d in damage],
         )
 
@@ -584,8 +586,8 @@ class Run:
         if status == "running":
             return "not taken yet (the run is still acquiring)"
         if status == "completed":
-            return "no journal line (cut off; --resume takes it again)"
-        return f"not taken (the run is {status}; --resume takes it)"
+            return f"no journal line (cut off; {setting('resume')} takes it again)"
+        return f"not taken (the run is {status}; {setting('resume')} takes it)"
 
     def verified(self, allow_damaged: bool = False) -> Run:
         """This run with every frame and dark read and checked, and every planned one present.
@@ -663,7 +665,7 @@ def open_run(path: str | Path) -> Run:
     InputError
         `path` is not a run folder zcam can read; the message names the file.
     """
-    run_dir = Path(path)
+    run_dir = as_path("path", path, "a run folder")
     record = read_record(run_dir)
     refuse_links(run_dir)
     profile = validate_profile(record["profile"], source=f"{run_dir / RECORD_NAME}: profile")
@@ -710,7 +712,9 @@ def leftover_folder(path: Path) -> bool:
 def remove_leftover(path: Path) -> None:
     """Remove a `leftover_folder` (and nothing else)."""
     if not leftover_folder(path):
-        raise InputError(f"{path}: already exists; choose a new --out or add --resume")
+        raise InputError(
+            f"{path}: already exists; choose a new {option('out')} or add {setting('resume')}"
+        )
     shutil.rmtree(path)
 
 
@@ -725,7 +729,10 @@ def check_new_run_folder(path: Path) -> None:
     parent = path.absolute().parent
     if path.is_symlink() or path.exists():
         kind = "a file" if path.is_file() else "a folder"
-        raise InputError(f"{path}: already exists ({kind}); choose a new --out or add --resume")
+        raise InputError(
+            f"{path}: already exists ({kind}); choose a new {option('out')} or add "
+            f"{setting('resume')}"
+        )
     if not parent.exists():
         raise InputError(f"{path}: parent folder {parent} does not exist")
     if not parent.is_dir():

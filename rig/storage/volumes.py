@@ -30,6 +30,7 @@ from typing import Any, cast
 import numpy as np
 import zarr
 
+from zcam.config.arguments import as_path
 from zcam.config.errors import InputError
 from zcam.recon.grids import Axis, SceneGrid
 from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
@@ -163,7 +164,7 @@ def open_volume(folder: str | Path) -> Reconstruction:
     InputError
         `folder` is not a readable volume folder.
     """
-    folder = Path(folder)
+    folder = as_path("folder", folder, "a volume folder")
     store = folder / "volume.zarr"
     if not store.is_dir():
         raise InputError(f"{folder}: expected a volume folder holding volume.zarr")

@@ -27,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from zcam.config.arguments import as_path, checked_bool
 from zcam.config.errors import InputError
+from zcam.config.names import option
 from zcam.config.profile import Profile, load_profile
 from zcam.rig.devices.camera import Camera
 from zcam.rig.devices.factory import DeviceOpener, open_devices
@@ -50,9 +52,16 @@ ProfileSource = Profile | str | Path
 """A validated profile, a bundled profile's name, or the path of a profile file."""
 
 
-def as_profile(source: ProfileSource) -> Profile:
-    """`source` as a validated profile (InputError naming the file when it is not one)."""
-    return source if isinstance(source, Profile) else load_profile(source)
+def as_profile(source: ProfileSource, name: str = "profile") -> Profile:
+    """`source` as a validated profile (InputError naming the file when it is not one, or the
+    parameter `name` when it is neither a Profile nor a path)."""
+    return (
+        source
+        if isinstance(source, Profile)
+        else load_profile(
+            as_path(name, source, "a Profile, a bundled profile's name or a profile file")
+        )
+    )
 
 
 def _frame_dtype(camera: Camera, profile: Profile) -> np.dtype:
@@ -78,7 +87,7 @@ def _finish_without_devices(writer: RunWriter, out: Path, n_events: int) -> RunS
         if writer.record["status"] == "completed":
             raise InputError(
                 f"{out}: already completed, every frame verified; nothing to resume "
-                "(choose a new --out to take another run)"
+                f"(choose a new {option('out')} to take another run)"
             )
         log.info("%s: every frame is already there; marking the run completed", out)
         writer.begin_session("resume", writer.record.get("firmware", {}))
@@ -207,8 +216,14 @@ def acquire(
     RigError
         A device failed before the run began.
     """
-    out = Path(out)
-    status = run_acquisition(as_profile(profile), out, resume=resume, home=home, progress=progress)
+    out = as_path("out", out)
+    status = run_acquisition(
+        as_profile(profile),
+        out,
+        resume=checked_bool("resume", resume),
+        home=checked_bool("home", home),
+        progress=checked_bool("progress", progress),
+    )
     if status.state is not RunState.COMPLETED:
         raise stopped_error(out, status)
     return open_run(out)

@@ -18,6 +18,7 @@ registration: a polynomial needs more usable positions than it has terms.
 from __future__ import annotations
 
 import math
+import os
 import shutil
 import warnings
 from collections.abc import Sequence
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 
 from zcam.calib.models import LeadFit
 from zcam.calib.record import (
@@ -33,9 +35,12 @@ from zcam.calib.record import (
     PointSourceStack,
     ResidualImage,
     ideal_calibration,
+    mask_inputs,
     residual_images,
 )
 from zcam.calib.record import calibrate as calibrate_stacks
+from zcam.config.arguments import Arguments, as_path, shown
+from zcam.config.base import Bool, Finite, Int, Text
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile
 from zcam.config.sim import PointsScene
@@ -52,9 +57,14 @@ RunSource = Run | str | Path
 """An opened run, or the path of a run folder."""
 
 
-def as_run(source: RunSource) -> Run:
-    """`source` as an opened run (InputError naming the folder when it is not one)."""
-    return source if isinstance(source, Run) else open_run(source)
+def as_run(source: RunSource, name: str = "run") -> Run:
+    """`source` as an opened run (InputError naming the folder when it is not one, or the
+    parameter `name` when it is not a path)."""
+    return (
+        source
+        if isinstance(source, Run)
+        else open_run(as_path(name, source, "a Run or a run folder"))
+    )
 
 
 def warn_saturated(run: Run) -> None:
@@ -158,25 +168,46 @@ def check_positive(**values: float | None) -> None:
 
 
 def _sources(run_or_runs: RunSource | Sequence[RunSource]) -> list[RunSource]:
-    sources = [run_or_runs] if isinstance(run_or_runs, (Run, str, Path)) else list(run_or_runs)
+    sources = [run_or_runs] if isinstance(run_or_runs, Run | str | os.PathLike) else run_or_runs
+    if not isinstance(sources, Sequence):
+        raise InputError(
+            f"run_or_runs: expected a run (a Run or its folder) or a list of two, got "
+            f"{shown(run_or_runs)}"
+        )
     if len(sources) not in (1, 2):
         raise InputError(
             f"runs: expected one point-source run, or two at different depths; got {len(sources)}"
         )
-    return sources
+    return list(sources)
 
 
-def _depths(n_runs: int, source_depth_mm: float | Sequence[float] | None) -> list[float | None]:
-    if source_depth_mm is None or isinstance(source_depth_mm, (int, float)):
+def _depths(
+    n_runs: int, source_depth_mm: float | tuple[float | None, ...] | None
+) -> list[float | None]:
+    if source_depth_mm is None or isinstance(source_depth_mm, float):
         depths = [source_depth_mm] + [None] * (n_runs - 1)
     else:
-        depths = [None if d is None else float(d) for d in source_depth_mm]
+        depths = list(source_depth_mm)
     if len(depths) != n_runs:
         raise InputError(
             f"source_depth_mm: expected one depth per run ({n_runs}), got {len(depths)}"
         )
     check_positive(**{f"source_depth_mm[{k}]": d for k, d in enumerate(depths)})
     return depths
+
+
+class CalibrateArguments(Arguments):
+    """The arguments of `calibrate` by type; their ranges are checked where they are used."""
+
+    source_depth_mm: Finite | tuple[Finite | None, ...] | None = Field(
+        None, description="a source depth in mm, or a list of one per run"
+    )
+    ideal: Bool = False
+    wavelength_nm: Finite | None = None
+    drift_degree: Int = 2
+    lead_mm: Finite | None = None
+    lead_fit: LeadFit | Text = LeadFit.REFINE
+    allow_damaged: Bool = False
 
 
 def calibrate(
@@ -230,13 +261,22 @@ def calibrate(
         A run is not a point-source run zcam can read, the runs do not belong together, or a
         value is out of range.
     """
+    arguments = CalibrateArguments.checked(
+        source_depth_mm=source_depth_mm,
+        ideal=ideal,
+        wavelength_nm=wavelength_nm,
+        drift_degree=drift_degree,
+        lead_mm=lead_mm,
+        lead_fit=lead_fit,
+        allow_damaged=allow_damaged,
+    )
     check_positive(wavelength_nm=wavelength_nm, lead_mm=lead_mm)
     lead_fit = as_lead_fit(lead_fit)
     if drift_degree < 0:
         raise InputError(f"drift_degree: expected 0 or more, got {drift_degree}")
     sources = _sources(run_or_runs)
-    depths = _depths(len(sources), source_depth_mm)
-    runs = [as_run(source).verified(allow_damaged) for source in sources]
+    depths = _depths(len(sources), arguments.source_depth_mm)
+    runs = [as_run(source, "run_or_runs").verified(allow_damaged) for source in sources]
     run, profile = runs[0], runs[0].profile
     for each in runs:
         warn_saturated(each)
@@ -250,7 +290,11 @@ def calibrate(
             profile.sensor.pixel_pitch_mm,
             (run.frames.shape[1], run.frames.shape[2]),
             depths[0] or profile_source_depth_mm(profile),
-            inputs={"run": str(run.path), "skipped_frames": run.skipped_json()},
+            inputs={
+                "run": str(run.path),
+                "skipped_frames": run.skipped_json(),
+                **mask_inputs(run_mask(run)),
+            },
         )
     stack = stack_from_run(run, source_depth(run, depths[0]))
     wavelength_mm = wavelength_nm * 1e-6 if wavelength_nm else profile_wavelength_mm(profile)

@@ -26,7 +26,10 @@ from typing import Any
 import numpy as np
 import tifffile
 
+from zcam.config.arguments import Arguments, PathArgument
+from zcam.config.base import Bool, Finite, Text
 from zcam.config.errors import InputError
+from zcam.config.names import option, setting
 from zcam.config.profile import Profile, load_profile, resolve_profile_path, validate_profile
 from zcam.recon.masks import DEFAULT_PITCH_MM, mask_from_settings, read_mask_image
 from zcam.rig.plan import CheckedPlan, expand_plan
@@ -67,7 +70,7 @@ class Orientation:
 
 @dataclass(frozen=True)
 class ImportRequest:
-    """Everything `zcam import` was asked to do; `profile_dir` is set when --profile was given."""
+    """Everything `zcam import` was asked to do; `profile_dir` is set when a profile was given."""
 
     source: Path
     out: Path
@@ -102,21 +105,29 @@ def validate_request(request: ImportRequest) -> None:
     """Refuse options that cannot work, before anything is read."""
     out = request.out
     if out.exists():
-        raise InputError(f"--out {out}: already exists; choose a new folder")
+        raise InputError(f"{option('out')} {out}: already exists; choose a new folder")
     if not out.absolute().parent.is_dir():
-        raise InputError(f"--out {out}: the folder {out.absolute().parent} does not exist")
-    _finite_positive(request.pixel_pitch_mm, "--pixel-pitch-mm")
-    _finite_positive(request.mask_pitch_mm, "--mask-pitch-mm")
+        raise InputError(
+            f"{option('out')} {out}: the folder {out.absolute().parent} does not exist"
+        )
+    _finite_positive(request.pixel_pitch_mm, option("pixel_pitch_mm"))
+    _finite_positive(request.mask_pitch_mm, option("mask_pitch_mm"))
     if request.mask_cells_file is not None and request.mask_pitch_mm is None:
-        raise InputError("--mask-cells: expected --mask-pitch-mm P (the cell pitch in mm) with it")
+        raise InputError(
+            f"{option('mask_cells_file')}: expected {setting('mask_pitch_mm', 'P')} (the cell "
+            "pitch in mm) with it"
+        )
     if request.mask_pitch_mm is not None and not (request.mask_name or request.mask_cells_file):
-        raise InputError("--mask-pitch-mm: expected --mask NAME or --mask-cells FILE with it")
-    for option, path in (
-        ("--gaps-mm", request.gaps_file),
-        ("--mask-cells", request.mask_cells_file),
+        raise InputError(
+            f"{option('mask_pitch_mm')}: expected {setting('mask', 'NAME')} or "
+            f"{setting('mask_cells_file', 'FILE')} with it"
+        )
+    for name, path in (
+        ("gaps_mm_file", request.gaps_file),
+        ("mask_cells_file", request.mask_cells_file),
     ):
         if path is not None and not path.is_file():
-            raise InputError(f"{option} {path}: no such file")
+            raise InputError(f"{option(name)} {path}: no such file")
 
 
 def check_gaps(gaps_mm: np.ndarray, n_frames: int, origin: str) -> None:
@@ -143,7 +154,10 @@ def _gaps_and_stage(
 ) -> tuple[np.ndarray, np.ndarray, str]:
     geometry = request.profile.geometry
     if request.gaps_file is not None and stack.format is not SourceFormat.FOLDER:
-        gaps, origin = importers.read_gaps_csv(request.gaps_file), f"--gaps-mm {request.gaps_file}"
+        gaps, origin = (
+            importers.read_gaps_csv(request.gaps_file),
+            f"{option('gaps_mm_file')} {request.gaps_file}",
+        )
     elif stack.gaps_mm is not None:
         key = "npz key 'gaps_mm'" if stack.format is SourceFormat.NPZ else "gaps"
         gaps, origin = stack.gaps_mm, f"{request.source}: {key}"
@@ -157,7 +171,7 @@ def _gaps_and_stage(
     else:
         raise InputError(
             f"{request.source}: no gaps in the source (no PositionZ on every plane); "
-            "give --gaps-mm FILE"
+            f"give {setting('gaps_mm_file', 'FILE')}"
         )
     check_gaps(gaps, len(stack.frames), origin)
     return gaps, np.asarray([geometry.stage_mm(float(g)) for g in gaps]), origin
@@ -171,13 +185,16 @@ def check_complete(stack: SourceStack, request: ImportRequest) -> None:
     missing = []
     if request.gaps_file is None and stack.gaps_mm is None and stack.stage_mm is None:
         missing.append(
-            "gaps (no npz key 'gaps_mm'): add it or give --gaps-mm FILE"
+            f"gaps (no npz key 'gaps_mm'): add it or give {setting('gaps_mm_file', 'FILE')}"
             if npz
-            else "gaps (no PositionZ on every plane): give --gaps-mm FILE"
+            else f"gaps (no PositionZ on every plane): give {setting('gaps_mm_file', 'FILE')}"
         )
     if request.pixel_pitch_mm is None and stack.pixel_pitch_mm is None and not explicit_profile:
         where = "no npz key 'pixel_pitch_mm'" if npz else "none in the source"
-        missing.append(f"a pixel pitch ({where}): give --pixel-pitch-mm P or a --profile")
+        missing.append(
+            f"a pixel pitch ({where}): give {setting('pixel_pitch_mm', 'P')} or a "
+            f"{option('profile')}"
+        )
     explicit_mask = request.mask_name is not None or request.mask_cells_file is not None
     if not explicit_mask and stack.mask_cells is not None and stack.mask_pitch_mm is None:
         missing.append(
@@ -188,8 +205,9 @@ def check_complete(stack: SourceStack, request: ImportRequest) -> None:
     elif not (explicit_mask or stack.mask_cells is not None or explicit_profile):
         where = "no npz key 'mask_cells'" if npz else "none in the source"
         missing.append(
-            f"a mask ({where}): give --mask NAME, --mask-cells FILE --mask-pitch-mm P, "
-            "or a --profile"
+            f"a mask ({where}): give {setting('mask', 'NAME')}, "
+            f"{setting('mask_cells_file', 'FILE')} {setting('mask_pitch_mm', 'P')}, "
+            f"or a {option('profile')}"
         )
     if missing:
         keys = f" (npz keys: {', '.join(stack.metadata.get('keys', []))})" if npz else ""
@@ -220,13 +238,14 @@ def resolve_stack(stack: SourceStack, request: ImportRequest) -> ResolvedStack:
 def resolve_pixel_pitch(stack: SourceStack, request: ImportRequest) -> tuple[float, str]:
     """The pixel pitch (mm) and where it came from."""
     if request.pixel_pitch_mm is not None:
-        return request.pixel_pitch_mm, "--pixel-pitch-mm"
+        return request.pixel_pitch_mm, option("pixel_pitch_mm")
     if stack.pixel_pitch_mm is not None:
         return stack.pixel_pitch_mm, f"{request.source}"
     if request.profile_dir is not None:
-        return request.profile.sensor.pixel_pitch_mm, "--profile"
+        return request.profile.sensor.pixel_pitch_mm, option("profile")
     raise InputError(
-        f"{request.source}: no pixel pitch in the source; give --pixel-pitch-mm P or a --profile"
+        f"{request.source}: no pixel pitch in the source; give "
+        f"{setting('pixel_pitch_mm', 'P')} or a {option('profile')}"
     )
 
 
@@ -235,7 +254,7 @@ def mask_settings_from_name(name: str, pitch_mm: float | None) -> dict[str, Any]
     base, _, variant = name.partition(":")
     if base.startswith("mseq-2-") and base.removeprefix("mseq-2-").isdigit():
         if variant not in ("", "signed"):
-            raise InputError(f"--mask {name}: the only variant is ':signed'")
+            raise InputError(f"{option('mask')} {name}: the only variant is ':signed'")
         return {
             "kind": "mseq",
             "order": int(base.removeprefix("mseq-2-")),
@@ -244,7 +263,8 @@ def mask_settings_from_name(name: str, pitch_mm: float | None) -> dict[str, Any]
         }
     if base not in NAMED_MASK_KINDS or variant:
         raise InputError(
-            f"--mask {name}: expected one of {', '.join(NAMED_MASK_KINDS)}, mseq-2-N, mseq-2-N:signed"
+            f"{option('mask')} {name}: expected one of {', '.join(NAMED_MASK_KINDS)}, mseq-2-N, "
+            "mseq-2-N:signed"
         )
     kind = NAMED_MASK_KINDS[base]
     return {"kind": kind, "pitch_mm": pitch_mm or DEFAULT_PITCH_MM[kind]}
@@ -252,7 +272,7 @@ def mask_settings_from_name(name: str, pitch_mm: float | None) -> dict[str, Any]
 
 def read_mask_cells(path: Path) -> np.ndarray:
     """Transmission cells from .npy, .png or .tif(f): values divided by their maximum."""
-    where = f"--mask-cells {path}"
+    where = f"{option('mask_cells_file')} {path}"
     if path.suffix.lower() != ".npy":
         if path.suffix.lower() not in importers.FRAME_SUFFIXES:
             raise InputError(f"{where}: expected a .npy, .png, .tif or .tiff file")
@@ -267,8 +287,10 @@ def read_mask_cells(path: Path) -> np.ndarray:
     try:
         cells = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
-        raise InputError(f"--mask-cells {path}: cannot read as .npy ({exc})") from None
-    return normalized_cells(cells, f"--mask-cells {path}")
+        raise InputError(
+            f"{option('mask_cells_file')} {path}: cannot read as .npy ({exc})"
+        ) from None
+    return normalized_cells(cells, f"{option('mask_cells_file')} {path}")
 
 
 def normalized_cells(cells: np.ndarray, where: str) -> np.ndarray:
@@ -287,10 +309,18 @@ def resolve_mask(
 ) -> tuple[dict[str, Any], np.ndarray | None, str]:
     """Mask settings for the run's profile, cells to copy into the run (or None), the origin."""
     if request.mask_name is not None:
-        return mask_settings_from_name(request.mask_name, request.mask_pitch_mm), None, "--mask"
+        return (
+            mask_settings_from_name(request.mask_name, request.mask_pitch_mm),
+            None,
+            option("mask"),
+        )
     if request.mask_cells_file is not None:
         cells = read_mask_cells(request.mask_cells_file)
-        return _file_mask(request.mask_pitch_mm), cells, f"--mask-cells {request.mask_cells_file}"
+        return (
+            _file_mask(request.mask_pitch_mm),
+            cells,
+            f"{option('mask_cells_file')} {request.mask_cells_file}",
+        )
     if stack.mask_cells is not None:
         if stack.mask_pitch_mm is None:
             raise InputError(f"{request.source}: has mask_cells but no mask_pitch_mm")
@@ -298,7 +328,8 @@ def resolve_mask(
         return _file_mask(stack.mask_pitch_mm), cells, f"{request.source}: mask_cells"
     if request.profile_dir is None:
         raise InputError(
-            f"{request.source}: no mask; give --mask NAME, --mask-cells FILE or a --profile"
+            f"{request.source}: no mask; give {setting('mask', 'NAME')}, "
+            f"{setting('mask_cells_file', 'FILE')} or a {option('profile')}"
         )
     mask = request.profile.mask
     if mask.kind == "file":
@@ -415,7 +446,9 @@ def import_request(request: ImportRequest) -> None:
         if changes:
             raise InputError(f"{changes[0]} while it was being imported; import it again")
         if out.exists():
-            raise InputError(f"--out {out}: appeared while importing; choose a new folder")
+            raise InputError(
+                f"{option('out')} {out}: appeared while importing; choose a new folder"
+            )
         os.rename(staging / out.name, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -437,6 +470,22 @@ def import_summary(run: Run) -> dict[str, Any]:
         "pixel_pitch_mm": run.profile.sensor.pixel_pitch_mm,
         "mask": run.profile.mask.model_dump(mode="json"),
     }
+
+
+class ImportArguments(Arguments):
+    """The arguments of `import_stack` by type; their values are checked by `validate_request`."""
+
+    source: PathArgument
+    out: PathArgument
+    profile: PathArgument | None = None
+    gaps_mm_file: PathArgument | None = None
+    pixel_pitch_mm: Finite | None = None
+    flip_x: Bool = False
+    flip_y: Bool = False
+    transpose: Bool = False
+    mask: Text | None = None
+    mask_cells_file: PathArgument | None = None
+    mask_pitch_mm: Finite | None = None
 
 
 def import_stack(
@@ -485,18 +534,31 @@ def import_stack(
     Run
         The new run, complete, with its frames in ascending gap.
     """
-    name = profile if profile is not None else DEFAULT_PROFILE
-    request = ImportRequest(
-        source=Path(source),
-        out=Path(out),
-        profile=load_profile(name),
-        profile_dir=resolve_profile_path(name).parent if profile is not None else None,
-        gaps_file=None if gaps_mm_file is None else Path(gaps_mm_file),
+    given = ImportArguments.checked(
+        source=source,
+        out=out,
+        profile=profile,
+        gaps_mm_file=gaps_mm_file,
         pixel_pitch_mm=pixel_pitch_mm,
-        orientation=Orientation(flip_x, flip_y, transpose),
-        mask_name=mask,
-        mask_cells_file=None if mask_cells_file is None else Path(mask_cells_file),
+        flip_x=flip_x,
+        flip_y=flip_y,
+        transpose=transpose,
+        mask=mask,
+        mask_cells_file=mask_cells_file,
         mask_pitch_mm=mask_pitch_mm,
     )
+    name = given.profile if given.profile is not None else DEFAULT_PROFILE
+    request = ImportRequest(
+        source=given.source,
+        out=given.out,
+        profile=load_profile(name),
+        profile_dir=resolve_profile_path(name).parent if given.profile is not None else None,
+        gaps_file=given.gaps_mm_file,
+        pixel_pitch_mm=given.pixel_pitch_mm,
+        orientation=Orientation(given.flip_x, given.flip_y, given.transpose),
+        mask_name=given.mask,
+        mask_cells_file=given.mask_cells_file,
+        mask_pitch_mm=given.mask_pitch_mm,
+    )
     import_request(request)
-    return open_run(out)
+    return open_run(given.out)

@@ -20,6 +20,11 @@ time, which `reconstruct` logs and checks against the memory available (`check_m
 with one line naming a binning that fits). `execute` then runs it. The Cartesian volume is
 resampled a few depth planes at a time, after the operator and the solver's buffers are gone.
 
+A calibration belongs to its mask: one fitted on another mask than the run's is refused, naming
+both (`calib.record.check_fitted_mask`). A run whose gaps reach beyond the gaps the calibration
+was fitted on (by more than half their spacing) is reconstructed with the calibration's models
+extrapolated, and a warning that the volume's summary also records (`warnings`).
+
 Every frame and dark is checked against its journal checksum as it is read: a run with missing
 or damaged frames is refused (`DamagedRun`, naming them) unless `allow_damaged`, which leaves
 them out and lists them in the summary's `skipped_frames`. Frames with saturated pixels are
@@ -37,14 +42,25 @@ import resource
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field, model_validator
 
-from zcam.calib.record import Calibration
+from zcam.calib.record import Calibration, check_fitted_mask
+from zcam.config.arguments import Arguments, checked_bool
+from zcam.config.base import (
+    Bool,
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    Text,
+)
 from zcam.config.errors import InputError
+from zcam.config.names import option, setting
 from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
 from zcam.recon.masks import Mask, mask_from_settings
@@ -68,13 +84,11 @@ from zcam.recon.resample import SensorWindow
 from zcam.recon.scene import cartesian_axes, to_cartesian
 from zcam.rig.storage.runs import Run, open_run
 from zcam.rig.storage.volumes import Reconstruction
-from zcam.rig.workflows.calibrate import RunSource, as_run, warn_saturated
+from zcam.rig.workflows.calibrate import RunSource, as_run, run_mask, warn_saturated
 
 log = logging.getLogger(__name__)
 
 PITCH_RTOL = 1e-6
-KERNELS = ("mask", "psf")
-SOLVER_NAMES = ("tikhonov", "fista", "tv")
 
 
 def run_frames(run: Run) -> np.ndarray:
@@ -113,6 +127,32 @@ def calibrated_geometry(run: Run, calibration: Calibration) -> StackGeometry:
             f"{run.path}: the calibration maps this run's stage readings to non-positive gaps"
         )
     return StackGeometry(gaps, np.asarray(calibration.drift_px_at(gaps), dtype=np.float64), pitch)
+
+
+def _named(calibration_path: Path | None) -> str:
+    return str(calibration_path) if calibration_path is not None else "(given as an object)"
+
+
+def extrapolation_note(
+    run: Run, calibration: Calibration, geometry: StackGeometry, calibration_path: Path | None
+) -> str | None:
+    """A warning when the run's gaps reach beyond the gaps the calibration was fitted on by
+    more than half their mean spacing (its scale and drift models are extrapolated there),
+    else None."""
+    fitted = np.asarray(calibration.gaps_mm, dtype=np.float64)[calibration.usable]
+    fitted = fitted[np.isfinite(fitted)]
+    if fitted.size < 2:
+        return None
+    low, high = float(fitted.min()), float(fitted.max())
+    margin = (high - low) / (fitted.size - 1) / 2
+    near, far = float(np.min(geometry.gaps_mm)), float(np.max(geometry.gaps_mm))
+    if low - margin <= near and far <= high + margin:
+        return None
+    return (
+        f"{run.path}: gaps {near:.3f}–{far:.3f} mm reach beyond the {low:.3f}–{high:.3f} mm the "
+        f"calibration {_named(calibration_path)} was fitted on; its gap and drift models are "
+        "extrapolated there (calibrate over the run's whole range)"
+    )
 
 
 def _resolve(path_text: str, near: Path | None) -> Path:
@@ -162,48 +202,45 @@ def kernel_mask(
     return measured
 
 
-def check_options(
-    *,
-    solver: str | None,
-    lambda_rel: float | None,
-    iterations: int | None,
-    model: str,
-    kernel: str,
-    depth_range_mm: tuple[float, float] | None,
-    tol: float | None = None,
-    binning: int | None = None,
-    roi_px: Sequence[int] | None = None,
-    scene_margin: SceneMargin | None = None,
-) -> None:
-    """Refuse out-of-range reconstruction options before any work, naming the option."""
-    if solver is not None and solver not in SOLVER_NAMES:
-        raise InputError(f"solver: expected one of {', '.join(SOLVER_NAMES)}, got {solver!r}")
-    if iterations is not None and iterations < 1:
-        raise InputError(f"iterations: expected ≥ 1, got {iterations}")
-    if lambda_rel is not None and not (math.isfinite(lambda_rel) and lambda_rel > 0):
-        raise InputError(f"lambda_rel: expected a finite value > 0, got {lambda_rel}")
-    if model not in {m.value for m in ModelPath}:
-        raise InputError(
-            f"model: expected one of {', '.join(m.value for m in ModelPath)}, got {model!r}"
-        )
-    if kernel not in KERNELS:
-        raise InputError(f"kernel: expected one of {', '.join(KERNELS)}, got {kernel!r}")
-    if depth_range_mm is not None:
-        near, far = depth_range_mm
-        if not (0 < near < far and math.isfinite(far)):
-            raise InputError(f"depth_range_mm: expected 0 < near < far, got {near} {far}")
-    if tol is not None and not (math.isfinite(tol) and tol >= 0):
-        raise InputError(f"tol: expected a finite value ≥ 0, got {tol}")
-    if binning is not None and not (isinstance(binning, int) and binning >= 1):
-        raise InputError(f"bin: expected an integer ≥ 1, got {binning!r}")
-    if roi_px is not None and (
-        len(roi_px) != 4 or any(not isinstance(v, int) or v < 0 for v in roi_px)
-    ):
-        raise InputError(f"roi: expected four whole numbers x y width height, got {roi_px!r}")
-    if scene_margin is not None and not (
-        scene_margin == "auto" or (isinstance(scene_margin, int) and scene_margin >= 0)
-    ):
-        raise InputError(f"scene_margin: expected auto or a whole number ≥ 0, got {scene_margin!r}")
+class ReconstructOptions(Arguments):
+    """The options of `reconstruct` (and of each task of a sweep), checked before any work.
+
+    None leaves an option to the run profile's `[recon]` block.
+    """
+
+    solver: Literal["tikhonov", "fista", "tv"] | None = None
+    lambda_rel: PositiveFloat | None = None
+    iterations: PositiveInt | None = None
+    tol: NonNegativeFloat | None = None
+    model: Literal["sensor", "resampled"] = ModelPath.SENSOR.value
+    kernel: Literal["mask", "psf"] = "mask"
+    planes: Text | list[NonNegativeInt] = Field(
+        "all", description="'all', 'farthest' or a list of frame indices"
+    )
+    depth_range_mm: tuple[PositiveFloat, PositiveFloat] | None = Field(
+        None, description="(near, far) depths in mm, 0 < near < far"
+    )
+    binning: PositiveInt | None = None
+    roi_px: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = Field(
+        None, description="(x, y, width, height) in whole pixels"
+    )
+    scene_margin: Literal["auto"] | NonNegativeInt | None = Field(
+        None, description="'auto' or a whole number of voxels ≥ 0"
+    )
+    allow_damaged: Bool = False
+
+    @model_validator(mode="after")
+    def _near_before_far(self) -> ReconstructOptions:
+        if self.depth_range_mm is not None:
+            near, far = self.depth_range_mm
+            if not near < far:
+                raise ValueError(f"depth_range_mm: expected 0 < near < far, got {near} {far}")
+        return self
+
+
+def check_options(**options: Any) -> ReconstructOptions:
+    """`ReconstructOptions` from keywords, or InputError naming each wrong one."""
+    return ReconstructOptions.checked(**options)
 
 
 def as_calibration(source: Calibration | str | Path) -> tuple[Calibration, Path | None]:
@@ -213,7 +250,7 @@ def as_calibration(source: Calibration | str | Path) -> tuple[Calibration, Path 
     path = Path(source)
     if path.is_dir():
         raise InputError(
-            f"{path}: expected a calibration file (zcam calibrate --out), got a folder"
+            f"{path}: expected a calibration file (as zcam calibrate writes), got a folder"
         )
     if not path.is_file():
         raise InputError(f"{path}: no such calibration file")
@@ -242,6 +279,8 @@ class ReconstructionSetup:
     """The frames' geometry as the model sees them: windowed and binned."""
     plan: ProblemPlan
     estimate: ResourceEstimate
+    warnings: list[str] = field(default_factory=list)
+    """What `prepare` warned about, which the volume's summary also records."""
 
     def summary(self) -> dict[str, Any]:
         """The options and the estimate, as `--dry-run` prints them."""
@@ -291,13 +330,6 @@ def frame_shape(run: Run) -> tuple[int, int]:
     return int(rows), int(cols)
 
 
-def _roi(values: Sequence[int] | None) -> tuple[int, int, int, int] | None:
-    if values is None:
-        return None
-    x, y, width, height = (int(v) for v in values)
-    return x, y, width, height
-
-
 def _load_bytes(run: Run, window: SensorWindow) -> int:
     """What `run_frames` and the window hold at once: the stored stack, its float32 copy and
     the binned copy (or the darks being averaged)."""
@@ -335,44 +367,51 @@ def prepare(
 ) -> ReconstructionSetup:
     """Resolve a reconstruction's options against the run's profile and plan it (no frames
     are read). Parameters as `reconstruct`."""
-    check_options(
+    options = check_options(
         solver=solver,
         lambda_rel=lambda_rel,
         iterations=iterations,
+        tol=tol,
         model=model,
         kernel=kernel,
+        planes=planes,
         depth_range_mm=depth_range_mm,
-        tol=tol,
         binning=binning,
         roi_px=roi_px,
         scene_margin=scene_margin,
+        allow_damaged=allow_damaged,
     )
-    run = as_run(run).verified(allow_damaged)
+    run = as_run(run).verified(options.allow_damaged)
     warn_saturated(run)
     calibration, calibration_path = as_calibration(calibration)
     settings = run.profile.recon
-    near, far = depth_range_mm or (settings.depth_near_mm, settings.depth_far_mm)
-    solver = solver or settings.solver
+    near, far = options.depth_range_mm or (settings.depth_near_mm, settings.depth_far_mm)
+    solver = options.solver or settings.solver
     window = SensorWindow(
-        binning or settings.bin, _roi(roi_px if roi_px is not None else settings.roi)
+        options.binning or settings.bin,
+        options.roi_px if options.roi_px is not None else settings.roi,
     )
-    margin = scene_margin if scene_margin is not None else settings.scene_margin
+    margin = options.scene_margin if options.scene_margin is not None else settings.scene_margin
+    check_fitted_mask(calibration, run_mask(run), str(run.path), _named(calibration_path))
     full = calibrated_geometry(run, calibration)
+    note = extrapolation_note(run, calibration, full, calibration_path)
+    if note is not None:
+        warnings.warn(note, stacklevel=2)
     full_shape = frame_shape(run)
     geometry = window_geometry(full, full_shape, window)
-    mask = kernel_mask(kernel, run, calibration, calibration_path)
+    mask = kernel_mask(options.kernel, run, calibration, calibration_path)
     plan = plan_problem(
         geometry,
         window.shape(full_shape),
         mask,
         depth_near_mm=near,
         depth_far_mm=far,
-        model=ModelPath(model),
-        planes=planes if isinstance(planes, str) else list(planes),
+        model=ModelPath(options.model),
+        planes=options.planes,
         scene_margin=margin,
         off_axis=window.roi_px is not None,
     )
-    iterations = iterations or settings.iterations
+    iterations = options.iterations or settings.iterations
     estimate = estimate_resources(
         plan,
         solver=solver,
@@ -387,11 +426,13 @@ def prepare(
         calibration=calibration,
         calibration_path=calibration_path,
         solver=solver,
-        lambda_rel=lambda_rel if lambda_rel is not None else settings.lambda_for(solver),
+        lambda_rel=(
+            options.lambda_rel if options.lambda_rel is not None else settings.lambda_for(solver)
+        ),
         iterations=iterations,
-        tol=tol if tol is not None else settings.tol,
-        model=model,
-        kernel=kernel,
+        tol=options.tol if options.tol is not None else settings.tol,
+        model=options.model,
+        kernel=options.kernel,
         depth_range_mm=(near, far),
         window=window,
         scene_margin=margin,
@@ -399,6 +440,7 @@ def prepare(
         geometry=geometry,
         plan=plan,
         estimate=estimate,
+        warnings=[] if note is None else [note],
     )
 
 
@@ -412,7 +454,7 @@ def check_memory(setup: ReconstructionSetup, available_bytes: int | None = None)
     needed = setup.estimate.peak_bytes
     if needed <= free:
         return
-    advice = "no binning up to 16 fits; free memory or use --roi"
+    advice = f"no binning up to {MAX_SUGGESTED_BIN} fits; free memory or use {option('roi_px')}"
     full_shape = frame_shape(setup.run)
     for factor in range(setup.window.binning + 1, MAX_SUGGESTED_BIN + 1):
         window = SensorWindow(factor, setup.window.roi_px)
@@ -445,7 +487,7 @@ def check_memory(setup: ReconstructionSetup, available_bytes: int | None = None)
             separable_mask=separable_terms(setup.mask) is not None,
         )
         if estimate.peak_bytes <= free:
-            advice = f"try --bin {factor}"
+            advice = f"try {setting('binning', factor)}"
             break
     raise InputError(f"needs {format_bytes(needed)}, {format_bytes(free)} free: {advice}")
 
@@ -509,7 +551,8 @@ def reconstruct(
         paper's size 200 a side, 15× the scene voxels and about 5× the time per iteration).
         Default: ``recon.scene_margin``.
     progress
-        Show the solver's progress bar on stderr.
+        Show the solver's progress bar on stderr, whether or not it is a terminal (in a
+        notebook too).
     allow_damaged
         Leave out frames that are missing or fail their checksum (listed in the summary's
         ``skipped_frames``) instead of refusing the run.
@@ -524,6 +567,7 @@ def reconstruct(
     Raises `InputError` before anything large is allocated when the estimated peak memory
     exceeds the memory available ("needs 31 GB, 22 GB free: try --bin 2").
     """
+    progress = checked_bool("progress", progress)
     setup = prepare(
         run,
         calibration,
@@ -590,7 +634,7 @@ def execute(
         lambda_rel=setup.lambda_rel,
         iterations=setup.iterations,
         tol=setup.tol,
-        progress=None if progress else False,
+        progress=progress,
         rank=setup.estimate.deflation_rank or None,
     )
     result, scene, timings = solution.result, problem.scene, problem.timings_s
@@ -617,6 +661,7 @@ def execute(
         "kernel": setup.kernel,
         "planes": plan.planes,
         "skipped_frames": run.skipped_json(),
+        "warnings": list(setup.warnings),
         "depth_range_mm": [near, far],
         "bin": setup.window.binning,
         "roi": list(setup.window.roi_px) if setup.window.roi_px else None,
