@@ -4,8 +4,9 @@
 
 For each event the engine moves the stage to the event's approach position, then to its target
 with the settle time (`Stage.move_to` returns after completion and read-back), drops the camera's
-stale frames, captures, and hands the frame to a `FrameWriter`, whose thread stores the chunk
-and then the journal line while the engine already moves to the next event. It never recomputes
+stale frames (a live camera's: a recorded source has none, rig.devices.camera), captures, and
+hands the frame to a `FrameWriter`, whose thread stores the chunk and then the journal line
+while the engine already moves to the next event. It never recomputes
 geometry: positions come from the events. `RunStatus.n_done` counts frames acquired while the run
 goes on and frames committed (journalled) once it has ended. Each journal line holds the commanded
 position, the read-back, and the stage reading calibration and reconstruction use (`stage_mm`,
@@ -14,9 +15,9 @@ within the read-back's resolution (`StageSteps`), else the read-back.
 
 Every frame is checked before it is handed over (`RunWriter.check_frame`: shape, dtype, values
 that fit the stored dtype, no NaN). A stage timeout or rejected command, a camera timeout, a stale
-frame (the camera's frame counter did not advance, or the frame equals the previous one taken
-elsewhere) or an invalid frame fails the attempt; the event is tried again up to `retries` times
-and every failed attempt is journalled with the frame. A stage alarm or disconnect, an exhausted
+frame of a live camera (its frame counter did not advance, or the frame equals the previous one
+taken elsewhere) or an invalid frame fails the attempt; the event is tried again up to `retries`
+times and every failed attempt is journalled with the frame. A stage alarm or disconnect, an exhausted
 retry count, a storage error, Ctrl-C or a stop sent from another command (`StageStopped`:
 the stage is already stopped) ends the run: every finished frame is kept and the run is
 marked interrupted, so it can be resumed. A storage error in the writer's thread ends the run at
@@ -365,12 +366,15 @@ class Engine:
             self.camera.set_exposure(event.exposure_s)
         if isinstance(self.camera, Shutter):
             self.camera.set_shutter(event.kind == "dark")
-        self.camera.discard(self.discard_frames)
+        if self.camera.live:
+            self.camera.discard(self.discard_frames)
         counter = self.camera.frame_counter
         captured = time.time()
         return captured, self.camera.capture(event.n_average, raw=event.n_average == 1), counter
 
     def _check_fresh(self, event: Event, frame: np.ndarray, counter_before: int) -> None:
+        if not self.camera.live:
+            return
         advanced = self.camera.frame_counter - counter_before
         if advanced < event.n_average:
             raise StaleFrame(

@@ -95,6 +95,11 @@ class VirtualCamera:
         return self._sensor.dtype
 
     @property
+    def live(self) -> bool:
+        """A live camera's stand-in: its frames can be stale (`stale_captures`)."""
+        return True
+
+    @property
     def frame_counter(self) -> int:
         """Frames delivered since `open` (a stale frame does not count)."""
         return self._frames

@@ -63,6 +63,7 @@ class FakeCamera:
     def __init__(self, stage, faults=None):
         self.stage = stage
         self.frame_counter = 0
+        self.live = True
         self.captures = 0
         self.faults = dict(faults or {})  # capture number -> "timeout" | "stale"
         self.last = None

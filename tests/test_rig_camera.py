@@ -224,3 +224,59 @@ def test_the_frame_timeout_holds_when_the_driver_read_never_returns(
     captures[0].release_read.set()
     np.testing.assert_array_equal(camera.capture(raw=True), _frame16(3))
     camera.close()
+
+
+def test_a_recorded_source_is_not_live_and_a_device_is(gray16_pattern: str, tmp_path: Path) -> None:
+    video = tmp_path / "stack.avi"
+    video.write_bytes(b"")
+    assert not OpenCVCameraDriver(OpenCVCamera(source=gray16_pattern, backend="images")).live
+    assert not OpenCVCameraDriver(OpenCVCamera(source=str(video), backend="ffmpeg")).live
+    assert OpenCVCameraDriver(OpenCVCamera(source=0)).live
+    assert OpenCVCameraDriver(OpenCVCamera(source="/dev/video0", backend="v4l2")).live
+    assert OpenCVCameraDriver(OpenCVCamera(source="rtsp://camera/stream")).live
+
+
+@pytest.mark.parametrize("discard_frames", [0, 2])
+def test_an_image_sequence_on_the_simulated_stage_stores_file_k_as_the_kth_frame(
+    tmp_path: Path, discard_frames: int
+) -> None:
+    """Issue 24 items 3 and 5: with `port = "sim"` the profile's OpenCV camera takes the frames
+    (not the virtual camera), and no file is lost to the stale-frame flush."""
+    import json
+
+    from zcam.config.profile import validate_profile
+    from zcam.rig.engine import RunState
+    from zcam.rig.storage.runs import open_run
+    from zcam.rig.workflows.acquire import run_acquisition
+
+    n_dark, n_positions = 1, 5
+    for k in range(n_dark + n_positions + 3):
+        assert cv2.imwrite(str(tmp_path / f"png_{k:03d}.png"), _frame16(k))
+    pattern = str(tmp_path / "png_%03d.png")
+    profile = validate_profile(
+        {
+            "sensor": {"shape": list(SHAPE), "bit_depth": 16},
+            "plan": {"n_positions": n_positions, "n_dark": n_dark, "settle_s": 0.0},
+            "stage": {"kind": "grbl", "port": "sim", "soft_limits_mm": [4.0, 11.0]},
+            "camera": {
+                "kind": "opencv",
+                "source": pattern,
+                "backend": "images",
+                "discard_frames": discard_frames,
+            },
+            "sim": {"time_scale": 0.05},
+        }
+    )
+    status = run_acquisition(profile, tmp_path / "run")
+    assert status.state is RunState.COMPLETED, status.message
+    run = open_run(tmp_path / "run")
+    np.testing.assert_array_equal(run.completed("dark")[0], _frame16(0))
+    for k, frame in enumerate(run.completed()):
+        np.testing.assert_array_equal(frame, _frame16(n_dark + k))
+    assert all(entry["attempts"] == 1 for entry in run.journal)
+    record = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert {session["firmware"]["camera"] for session in record["sessions"]} == {
+        f"opencv:{pattern}"
+    }
+    assert record["profile"]["camera"]["kind"] == "opencv"
+    assert not (tmp_path / "run" / "truth.json").exists()

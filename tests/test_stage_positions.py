@@ -67,6 +67,7 @@ class PositionCamera:
     def __init__(self, stage: GrblLikeStage) -> None:
         self.stage = stage
         self.frame_counter = 0
+        self.live = True
         self._exposure = 0.0
 
     def exposure(self) -> float:

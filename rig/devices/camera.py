@@ -5,6 +5,12 @@ Frames are (rows, columns) arrays. `capture(n_average)` returns the float32 mean
 device's own integer dtype. Exposure is in seconds; setters return the value read back from the
 device, which may differ from the request (the backend logs it when it does).
 
+A camera is `live` when frames arrive whether or not they are asked for (a device, a stream):
+frames taken while the stage moved wait in its buffer and must be dropped, and a frame can be
+stale (delivered twice). A recorded source (an image sequence, a video file) is not: each read
+is the next recorded frame, none is taken during motion, so none is dropped and none is stale
+(the engine's stale-frame rule applies to live cameras only).
+
 A camera that can take dark frames by itself (a shutter, or a source it controls) also
 implements `Shutter`; the engine closes it for the plan's dark events and opens it for the
 frames. Without one, dark frames see whatever light reaches the sensor: the operator covers it.
@@ -31,6 +37,11 @@ class Camera(Protocol):
     @property
     def dtype(self) -> np.dtype:
         """The raw frame dtype (uint8, uint16)."""
+        ...
+
+    @property
+    def live(self) -> bool:
+        """Whether frames arrive by themselves, so that some can be stale (see above)."""
         ...
 
     @property

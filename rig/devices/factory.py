@@ -28,11 +28,14 @@ Stage that sends each request to the service.
 the camera is opened, so that a stage command never loads OpenCV or numpy).
 
 `open_devices(profile, home)` is both together, connected and open, as the acquisition engine
-needs them: the simulated rig (`zcam.rig.devices.simulated`) when the profile says so, else the
-bench devices. A bench stage that needs homing is refused (`StageNotHomed`, naming `--home`)
-before the camera opens, unless `home` is set. The virtual camera with an emulator served on a
-pty by `zcam sim serve` (another process) renders at the stage's read-back (that emulator has
-ideal mechanics), so a bench profile can be tried end to end on it.
+needs them, each the device its own block names: the stage of `[stage]` (the emulator for
+`port = "sim"`) and the camera of `[camera]`. The simulated rig (`zcam.rig.devices.simulated`)
+is the emulated stage with the virtual camera; `port = "sim"` with an OpenCV camera is the
+emulated stage with that camera, never the virtual one. A bench stage that needs homing is
+refused (`StageNotHomed`, naming `--home`) before the camera opens, unless `home` is set. The
+virtual camera with an emulator served on a pty by `zcam sim serve` (another process) renders at
+the stage's read-back (that emulator has ideal mechanics), so a bench profile can be tried end
+to end on it; with a real stage it is refused (`check_sim_camera`).
 """
 
 from __future__ import annotations
@@ -299,14 +302,17 @@ DeviceOpener = Callable[[Profile, bool], AbstractContextManager[Devices]]
 
 @contextlib.contextmanager
 def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
-    """The profile's stage and camera: the simulated rig, or the bench devices.
+    """The profile's stage and camera, each the device its own block names.
 
-    A simulated controller loses its position whenever its port opens (as an Arduino does),
-    so the simulated stage is homed whenever its driver says it needs to be; a bench stage is
-    homed only when asked.
+    `port = "sim"` with the virtual camera is the simulated rig (`open_sim_rig`: the camera
+    renders the emulated carriage, imperfections included); with another camera it is the
+    emulated stage and that camera (a bench camera tried on a simulated stage). The virtual
+    camera on the pty of `zcam sim serve` renders at the stage's read-back. A simulated
+    controller loses its position whenever its port opens (as an Arduino does), so a simulated
+    stage is homed whenever its driver says it needs to be; a bench stage only when asked.
     """
     check_sim_camera(profile.camera.kind, profile.stage.port)
-    if profile.stage.is_sim:
+    if profile.stage.is_sim and profile.camera.kind == "sim":
         from zcam.rig.devices.simulated import open_sim_rig
 
         with open_sim_rig(profile) as rig:
@@ -318,7 +324,7 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
     write_truth: Callable[[Path], object] | None = None
     try:
         stage.connect()
-        if home:
+        if home or (stage.needs_homing and profile.stage.is_sim):
             stage.home()
         elif stage.needs_homing:
             raise not_homed(stage.name)

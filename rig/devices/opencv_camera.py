@@ -21,8 +21,11 @@ device since `open`.
 A file pattern (`frame_%03d.png`, with backend `images`, or `any`, which would otherwise pick
 FFmpeg and reduce 16-bit PNGs to 8 bits) is read by zcam itself with `cv2.imread(...,
 IMREAD_UNCHANGED)`, so every frame keeps its own bit depth; numbering starts at the first
-existing file from 0 up to 1000, as OpenCV's image-sequence backend does. OpenCV's own log
-lines (`[ WARN:0@…] …`) are silenced (`quiet_opencv`): zcam reports what matters itself.
+existing file from 0 up to 1000, as OpenCV's image-sequence backend does. Such a recorded
+source (and a video file) is not `live` (rig.devices.camera): its frames never arrive by
+themselves, so none is stale and the engine drops none after a move; file k is the k-th frame
+taken. OpenCV's own log lines (`[ WARN:0@…] …`) are silenced (`quiet_opencv`): zcam reports
+what matters itself.
 """
 
 from __future__ import annotations
@@ -77,6 +80,12 @@ def is_file_pattern(source: int | str, backend: str) -> bool:
     if not isinstance(source, str) or backend not in ("images", "any"):
         return False
     return "%" in source and Path(source).suffix.lower() in IMAGE_SUFFIXES
+
+
+def is_recorded(source: int | str, backend: str) -> bool:
+    """Whether the source is recorded (a file pattern, or a regular file such as a video), so
+    that each read is the next recorded frame and none arrives by itself (`Camera.live`)."""
+    return is_file_pattern(source, backend) or (isinstance(source, str) and Path(source).is_file())
 
 
 class FileSequence:
@@ -218,6 +227,13 @@ class OpenCVCameraDriver:
         self._frame_counter = 0
         self._exposure_s = math.nan
         self._gain = math.nan
+        self._live = not is_recorded(settings.source, settings.backend)
+
+    @property
+    def live(self) -> bool:
+        """False for a recorded source (an image sequence, a video file), whose frames are
+        never stale."""
+        return self._live
 
     @property
     def shape(self) -> tuple[int, int]:

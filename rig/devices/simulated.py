@@ -89,6 +89,10 @@ class SimulatedCamera:
         return self.virtual.dtype
 
     @property
+    def live(self) -> bool:
+        return self.virtual.live
+
+    @property
     def frame_counter(self) -> int:
         return self.virtual.frame_counter
 
