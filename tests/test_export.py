@@ -112,3 +112,18 @@ def test_a_name_without_ome_tif_warns_and_still_writes(run_dir, volume_dir, tmp_
         assert "warning:" in err and ".ome.tif" in err and str(out) in err
         with tifffile.TiffFile(out) as tif:
             assert tif.is_ome
+
+
+def test_import_refuses_a_volume_export_as_a_stack(volume_dir, tmp_path, capsys):
+    folder, _, _ = volume_dir
+    exported = tmp_path / "vol.ome.tif"
+    assert main(["export", str(folder), "--ome-tiff", str(exported)]) == 0
+    capsys.readouterr()
+    argv = ["import", str(exported), "--out", str(tmp_path / "run"), "--mask", "mseq-2-5"]
+    assert main([*argv, "--pixel-pitch-mm", "0.01"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"zcam: {exported}: a volume reconstructed by zcam (exported from a volume folder), not "
+        "a z-stack of frames; import the frames it came from (zcam export RUN writes them)"
+    ]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["vol.ome.tif"]

@@ -8,7 +8,9 @@ Formats (`detect_format` picks one from the path):
   stated units (absent units: µm, the OME default for lengths and Micro-Manager's stage unit).
   `PositionZ` is a stage reading, not a gap: `zcam import` maps it through the profile's
   geometry D = D0 + g·s. A file written by `zcam export` also carries every plane's gap in its
-  Description (JSON under the key "zcam"), which is read as the gaps.
+  Description (JSON under the key "zcam"), which is read as the gaps; the export of a volume
+  (its Description holds the volume's axes instead) is refused: its planes are depths of a
+  reconstruction, not frames.
 - `tiff`: a plain multi-page TIFF, one frame per page; gaps come from a CSV.
 - `npz`: a numpy archive laid out like ../shared/fixtures/fig5: `frames` (N, H, W), `gaps_mm`
   (N,), and when present `pixel_pitch_mm`, `mask_cells`, `mask_pitch_mm`.
@@ -439,16 +441,32 @@ def _ome_plane_values(
     )
 
 
-def _zcam_export_gaps(
-    description: ET.Element | None, n_planes: int, path: Path
-) -> np.ndarray | None:
-    """Gaps stored by `zcam export` in the image Description, or None for other files."""
+def _zcam_export(description: ET.Element | None) -> dict[str, Any]:
+    """What `zcam export` stored under "zcam" in the image Description ({} for other files)."""
     text = (description.text or "") if description is not None else ""
     try:
         stored = json.loads(text).get("zcam", {}) if text.lstrip().startswith("{") else {}
     except (json.JSONDecodeError, AttributeError):
-        return None
-    gaps = stored.get("gaps_mm") if isinstance(stored, dict) else None
+        return {}
+    return stored if isinstance(stored, dict) else {}
+
+
+def refuse_volume_export(description: ET.Element | None, path: Path) -> None:
+    """Refuse an OME-TIFF that `zcam export` wrote from a volume folder (its Description holds
+    the volume's axes and no gaps): its planes are depths of a reconstruction, not frames."""
+    stored = _zcam_export(description)
+    if "axes" in stored and "gaps_mm" not in stored:
+        raise InputError(
+            f"{path}: a volume reconstructed by zcam (exported from a volume folder), not a "
+            "z-stack of frames; import the frames it came from (zcam export RUN writes them)"
+        )
+
+
+def _zcam_export_gaps(
+    description: ET.Element | None, n_planes: int, path: Path
+) -> np.ndarray | None:
+    """Gaps stored by `zcam export` in the image Description, or None for other files."""
+    gaps = _zcam_export(description).get("gaps_mm")
     if gaps is None:
         return None
     gaps = np.asarray(gaps, dtype=np.float64)
@@ -466,6 +484,7 @@ def read_ome_tiff(path: Path) -> SourceStack:
             root = ET.fromstring(tif.ome_metadata or "")
         except ET.ParseError as exc:
             raise InputError(f"{path}: cannot parse the OME-XML ({exc})") from None
+        refuse_volume_export(root.find(".//ome:Image/ome:Description", _ome_namespace(root)), path)
         series = tif.series[0]
         check_claim(
             math.prod(series.shape) * np.dtype(series.dtype).itemsize, str(path), "its first image"
