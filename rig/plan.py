@@ -25,8 +25,11 @@ one line each, naming the key to change:
   positions or more (a read-back could then sit nearer the neighbouring position);
 - `check_duration` refuses a move longer than `MAX_SECONDS` on the stage's motion profile (no
   timeout could cover it); `estimate_duration_s` sums the motion-profile times of every move,
-  the settle times and the exposures;
-- `check_devices` refuses the simulated camera with a real stage.
+  the settle times and the exposures. The motion profile (`stage_motion`) is the slower of the
+  profile's speed and acceleration and the controller's where the profile states them
+  (`[stage.controller_settings]` `$11x`, `$12x` for GRBL);
+- `check_devices` refuses the simulated camera with a real stage, and a camera asked for another
+  frame shape than `sensor.shape` (the camera's frames are checked again when it opens).
 
 None needs a device, so `zcam plan` runs them dry, and `zcam config check` runs the same
 `checked_plan`: no profile passes one and fails the other.
@@ -47,6 +50,7 @@ from zcam.config.errors import InputError
 from zcam.config.optics import GeometrySettings
 from zcam.config.plan import PlanSettings
 from zcam.config.profile import Profile
+from zcam.config.stage import GrblStage, StageSettings
 from zcam.recon.grids import inverse_gaps_mm
 from zcam.rig.devices.stage import check_sim_camera
 from zcam.rig.devices.timing import move_duration_s
@@ -210,8 +214,16 @@ def check_duration(events: Sequence[Event], move_time_s: MoveTime) -> None:
 
 
 def check_devices(profile: Profile) -> None:
-    """Refuse the simulated camera with a real stage (it renders at an emulator's position)."""
+    """Refuse the simulated camera with a real stage (it renders at an emulator's position),
+    and a camera asked for frames of another shape than `sensor.shape`."""
     check_sim_camera(profile.camera.kind, profile.stage.port)
+    requested = getattr(profile.camera, "frame_shape", None)
+    if requested is not None and tuple(requested) != tuple(profile.sensor.shape):
+        rows, columns = profile.sensor.shape
+        raise InputError(
+            f"camera.frame_shape: expected sensor.shape [{rows}, {columns}] (the frames stored "
+            f"are the frames the camera delivers), got [{requested[0]}, {requested[1]}]"
+        )
 
 
 def moves_mm(events: Sequence[Event], start_mm: float | None = None) -> list[float]:
@@ -244,10 +256,49 @@ def estimate_duration_s(
     return motion_s + settle_s + exposure_s
 
 
+@dataclass(frozen=True)
+class StageMotion:
+    """The top speed (mm/s) and acceleration (mm/s²) estimates and timeouts assume, and the
+    profile keys they come from."""
+
+    max_speed_mm_s: float
+    accel_mm_s2: float
+    speed_from: str
+    accel_from: str
+
+    def describe(self) -> str:
+        return (
+            f"{self.max_speed_mm_s:g} mm/s ({self.speed_from}), {self.accel_mm_s2:g} mm/s² "
+            f"({self.accel_from})"
+        )
+
+
+def stage_motion(stage: StageSettings) -> StageMotion:
+    """The slower of the profile's `max_speed_mm_s` and `accel_mm_s2` and, for a GRBL stage,
+    the axis's `$11x` (mm/min) and `$12x` (mm/s²) where `[stage.controller_settings]` states
+    them: GRBL caps every feed at its `$11x` and accelerates at its `$12x` whatever the profile
+    says, and the driver refuses a controller whose settings differ from the stated ones.
+    Nothing here opens the port: a controller's value the profile does not state is not known
+    to `zcam plan`, whose estimate then assumes the profile's (the driver's timeouts use the
+    controller's, read on connect)."""
+    speed = (stage.max_speed_mm_s, "stage.max_speed_mm_s")
+    accel = (stage.accel_mm_s2, "stage.accel_mm_s2")
+    if isinstance(stage, GrblStage):
+        stated = stage.controller_settings_by_number()
+        rate, axis_accel = 110 + stage.axis_index, 120 + stage.axis_index
+        if rate in stated and stated[rate] / 60.0 < speed[0]:
+            speed = (stated[rate] / 60.0, f'stage.controller_settings "${rate}"')
+        if axis_accel in stated and stated[axis_accel] < accel[0]:
+            accel = (stated[axis_accel], f'stage.controller_settings "${axis_accel}"')
+    return StageMotion(speed[0], accel[0], speed[1], accel[1])
+
+
 def stage_move_time(profile: Profile) -> MoveTime:
-    """The profile stage's trapezoidal motion profile (`rig.timing`)."""
-    stage = profile.stage
-    return lambda distance_mm: move_duration_s(distance_mm, stage.max_speed_mm_s, stage.accel_mm_s2)
+    """The profile stage's trapezoidal motion profile (`rig.timing`) at `stage_motion`."""
+    motion = stage_motion(profile.stage)
+    return lambda distance_mm: move_duration_s(
+        distance_mm, motion.max_speed_mm_s, motion.accel_mm_s2
+    )
 
 
 def profile_duration_s(profile: Profile, events: Sequence[Event]) -> float:
@@ -297,9 +348,16 @@ def checked_plan(profile: Profile) -> CheckedPlan:
 
 def plan_summary(profile: Profile, plan: CheckedPlan) -> dict[str, Any]:
     """A checked plan as data: its limits, duration estimate and events (`zcam plan --json`)."""
+    motion = stage_motion(profile.stage)
     return {
         "soft_limits_mm": list(plan.soft_limits_mm),
         "limits": "ok",
         "estimate_s": profile_duration_s(profile, plan.events),
+        "motion": {
+            "max_speed_mm_s": motion.max_speed_mm_s,
+            "accel_mm_s2": motion.accel_mm_s2,
+            "speed_from": motion.speed_from,
+            "accel_from": motion.accel_from,
+        },
         "events": [event.to_json() for event in plan.events],
     }

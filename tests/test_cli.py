@@ -264,3 +264,17 @@ def test_analyze_overwrite_replaces_the_folder_once_the_new_one_is_complete(tmp_
         "pinhole_fig4.png",
     ]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["analysis", "cache", "small.toml"]
+
+
+@pytest.mark.parametrize("name", ["bench-grbl", "bench-zaber"])
+def test_bench_templates_take_darks_and_mark_only_values_without_defaults(name):
+    import tomllib
+
+    from zcam.config.profile import PROFILE_DIR
+
+    text = (PROFILE_DIR / f"{name}.toml").read_text(encoding="utf-8")
+    assert tomllib.loads(text)["plan"]["n_dark"] > 0
+    sensor = text[text.index("[sensor]") : text.index("[geometry]")]
+    marked = [line for line in sensor.splitlines() if "FILL IN" in line]
+    assert marked and all("pixel pitch" in line for line in marked), marked
+    assert "checks both against the camera" in sensor

@@ -207,6 +207,8 @@ PLAN_REFUSES = {
     "tolerance of a step": GRBL + "position_tolerance_mm = 0.05\n",
     "a move no timeout covers": GRBL + "max_speed_mm_s = 1e-5\n",
     "sim camera on a real stage": BENCH.format(port="/dev/ttyUSB0").replace("opencv", "sim"),
+    "a camera frame shape that is not the sensor's": BENCH.format(port="/dev/ttyUSB0")
+    + "frame_shape = [480, 640]\n[sensor]\nshape = [1080, 1440]\n",
 }
 
 

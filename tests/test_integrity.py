@@ -488,11 +488,12 @@ def test_reconstruct_warns_about_saturated_frames(tmp_path):
 
 
 def test_a_camera_that_delivers_fewer_bits_than_the_sensor_is_refused(tmp_path):
-    from zcam.rig.workflows.acquire import check_camera_depth
+    from zcam.rig.devices.camera import check_camera_frames
 
     class EightBit:
         name = "opencv:frame_%03d.png"
+        shape = SHAPE
         dtype = np.dtype(np.uint8)
 
     with pytest.raises(InputError, match=r"delivers uint8 frames.*bit_depth = 12.*lost"):
-        check_camera_depth(EightBit(), _profile())
+        check_camera_frames(EightBit(), _profile().sensor)

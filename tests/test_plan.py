@@ -19,6 +19,7 @@ from zcam.rig.plan import (
     estimate_duration_s,
     expand_plan,
     plan_gaps_mm,
+    plan_summary,
     profile_duration_s,
 )
 
@@ -165,6 +166,42 @@ def test_profile_estimate_uses_the_stage_motion_profile():
     assert move_duration_s(0.5, 4.0, 20.0) == pytest.approx(move_s)
     expected = 3 * move_s + 2 * profile.plan.exposure_s * (1 + profile.camera.discard_frames)
     assert profile_duration_s(profile, events) == pytest.approx(expected, rel=1e-12)
+
+
+def test_the_estimate_takes_the_slower_of_the_profile_and_the_stated_controller(capsys):
+    def profile(controller: dict[str, float]):
+        stage = {
+            "kind": "grbl",
+            "soft_limits_mm": [4.0, 11.0],
+            "max_speed_mm_s": 5.0,
+            "accel_mm_s2": 50.0,
+            "controller_settings": controller,
+        }
+        plan = {"spacing": "explicit", "gaps_mm": [6.0, 9.0], "overshoot_mm": 0.5}
+        return validate_profile({"plan": plan | {"settle_s": 0.0}, "stage": stage})
+
+    def expected_s(speed: float, accel: float, settings) -> float:
+        moves = (0.5, 2.5, 0.5)  # from rest at the first approach: to 6, back to 8.5, to 9
+        exposures = 2 * settings.plan.exposure_s
+        return sum(move_duration_s(d, speed, accel) for d in moves) + exposures
+
+    slower = profile({"$112": 120.0, "$122": 10.0})  # 2 mm/s, 10 mm/s²
+    faster = profile({"$112": 600.0, "$122": 80.0})
+    unstated = profile({})
+    for settings, speed, accel in ((slower, 2.0, 10.0), (faster, 5.0, 50.0), (unstated, 5.0, 50.0)):
+        events = checked_plan(settings).events
+        got = profile_duration_s(settings, events)
+        assert got == pytest.approx(expected_s(speed, accel, settings), rel=1e-12)
+    motion = plan_summary(slower, checked_plan(slower))["motion"]
+    assert motion == {
+        "max_speed_mm_s": 2.0,
+        "accel_mm_s2": 10.0,
+        "speed_from": 'stage.controller_settings "$112"',
+        "accel_from": 'stage.controller_settings "$122"',
+    }
+    assert plan_summary(unstated, checked_plan(unstated))["motion"]["accel_from"] == (
+        "stage.accel_mm_s2"
+    )
 
 
 def test_checked_plan_refuses_the_profile_before_any_device_exists():

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from pathlib import Path
 
 import cv2
@@ -280,3 +281,40 @@ def test_an_image_sequence_on_the_simulated_stage_stores_file_k_as_the_kth_frame
     }
     assert record["profile"]["camera"]["kind"] == "opencv"
     assert not (tmp_path / "run" / "truth.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("sensor", "message"),
+    [
+        (
+            {"shape": [114, 171], "bit_depth": 16},
+            "delivers 12×20 frames but sensor.shape = [114, 171]",
+        ),
+        (
+            {"shape": list(SHAPE), "bit_depth": 8},
+            "delivers uint16 frames (16 bits) but sensor.bit_depth = 8",
+        ),
+    ],
+)
+def test_frames_unlike_the_profiles_sensor_are_refused_before_the_stage_moves(
+    gray16_pattern: str, tmp_path: Path, mocker, sensor: dict, message: str
+) -> None:
+    from zcam.config.errors import InputError
+    from zcam.config.profile import validate_profile
+    from zcam.rig.devices.factory import EmulatedStage
+    from zcam.rig.workflows.acquire import run_acquisition
+
+    profile = validate_profile(
+        {
+            "sensor": sensor,
+            "plan": {"n_positions": 3},
+            "stage": {"kind": "grbl", "port": "sim", "soft_limits_mm": [4.0, 11.0]},
+            "camera": {"kind": "opencv", "source": gray16_pattern, "backend": "images"},
+        }
+    )
+    homing = mocker.spy(EmulatedStage, "home")
+    moves = mocker.spy(EmulatedStage, "move_to")
+    with pytest.raises(InputError, match=re.escape(f"camera opencv:{gray16_pattern}: {message}")):
+        run_acquisition(profile, tmp_path / "run")
+    assert homing.call_count == 0 and moves.call_count == 0
+    assert list(tmp_path.iterdir()) == []

@@ -1,7 +1,9 @@
 """`zcam plan PROFILE`: a dry run of the acquisition plan; nothing is opened or moved.
 
 Prints every event (dark frames first, then the frames in the approach order), the soft-limit
-check and the duration estimate; `--json` gives the same as data.
+check and the duration estimate, with the speed and acceleration it assumes: the slower of the
+profile's and the controller's where `[stage.controller_settings]` states them (`$112`, `$122`
+for a GRBL Z axis; `zcam plan` never opens the port); `--json` gives the same as data.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import json
 
 def _command(args: argparse.Namespace) -> int:
     from zcam.config.profile import load_profile, problems_of, profile_source
-    from zcam.rig.plan import checked_plan, plan_summary
+    from zcam.rig.plan import checked_plan, plan_summary, stage_motion
 
     profile = load_profile(args.profile)
     with problems_of(profile_source(args.profile)):
@@ -29,7 +31,10 @@ def _command(args: argparse.Namespace) -> int:
         )
     low, high = plan.soft_limits_mm
     print(f"limits: ok, every target and approach inside [{low}, {high}] mm")
-    print(f"estimate: {summary['estimate_s']:.2f} s for {len(plan.events)} events")
+    print(
+        f"estimate: {summary['estimate_s']:.2f} s for {len(plan.events)} events, moving at "
+        f"{stage_motion(profile.stage).describe()}"
+    )
     return 0
 
 

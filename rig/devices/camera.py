@@ -18,9 +18,14 @@ frames. Without one, dark frames see whatever light reaches the sensor: the oper
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
+
+from zcam.config.errors import InputError
+
+if TYPE_CHECKING:
+    from zcam.config.optics import SensorSettings
 
 
 @runtime_checkable
@@ -73,3 +78,30 @@ class Shutter(Protocol):
     """A camera that can block the light for dark frames."""
 
     def set_shutter(self, closed: bool) -> None: ...
+
+
+def check_camera_frames(camera: Camera, sensor: SensorSettings) -> None:
+    """Refuse an open camera whose frames are not the profile's `sensor.shape` and
+    `sensor.bit_depth`: another shape, or integer frames narrower than the depth (it would be
+    lost) or wider than it needs (uint16 frames for an 8-bit sensor)."""
+    rows, columns = camera.shape
+    if (rows, columns) != tuple(sensor.shape):
+        raise InputError(
+            f"camera {camera.name}: delivers {rows}×{columns} frames but sensor.shape = "
+            f"[{sensor.shape[0]}, {sensor.shape[1]}]; set sensor.shape = [{rows}, {columns}]"
+        )
+    dtype = np.dtype(camera.dtype)
+    if dtype.kind not in "ui":
+        return
+    bits, depth = 8 * dtype.itemsize, sensor.bit_depth
+    if bits < depth:
+        raise InputError(
+            f"camera {camera.name}: delivers {dtype} frames ({bits} bits) but sensor.bit_depth = "
+            f"{depth}: the depth would be lost; use a source that keeps it (camera.raw = true; "
+            f"an image sequence is read unchanged), or set sensor.bit_depth = {bits}"
+        )
+    if depth <= 8 < bits:
+        raise InputError(
+            f"camera {camera.name}: delivers {dtype} frames ({bits} bits) but sensor.bit_depth = "
+            f"{depth}; set sensor.bit_depth to the camera's (10, 12, 14 or 16)"
+        )

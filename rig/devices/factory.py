@@ -33,6 +33,8 @@ needs them, each the device its own block names: the stage of `[stage]` (the emu
 is the emulated stage with the virtual camera; `port = "sim"` with an OpenCV camera is the
 emulated stage with that camera, never the virtual one. A bench stage that needs homing is
 refused (`StageNotHomed`, naming `--home`) before the camera opens, unless `home` is set. The
+camera opens before the stage homes, and frames of another shape or bit depth than the
+profile's `[sensor]` are refused then (`check_camera_frames`), before anything moves. The
 virtual camera with an emulator served on a pty by `zcam sim serve` (another process) renders at
 the stage's read-back (that emulator has ideal mechanics), so a bench profile can be tried end
 to end on it; with a real stage it is refused (`check_sim_camera`).
@@ -319,14 +321,15 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
             rig.start(home)
             yield Devices(rig.stage, rig.camera, rig.write_truth)
         return
+    from zcam.rig.devices.camera import check_camera_frames
+
     stage = open_stage(profile)
     camera: Camera | None = None
     write_truth: Callable[[Path], object] | None = None
     try:
         stage.connect()
-        if home or (stage.needs_homing and profile.stage.is_sim):
-            stage.home()
-        elif stage.needs_homing:
+        homing = home or (stage.needs_homing and profile.stage.is_sim)
+        if stage.needs_homing and not homing:
             raise not_homed(stage.name)
         if profile.camera.kind == "sim":
             from zcam.rig.devices.simulated import camera_at_reading
@@ -335,6 +338,9 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
         else:
             camera = open_camera(profile)
         camera.open()
+        check_camera_frames(camera, profile.sensor)
+        if homing:
+            stage.home()
         yield Devices(stage, camera, write_truth)
     finally:
         if camera is not None:

@@ -11,10 +11,11 @@ frames are all there but whose record never said so (its last record write faile
 completed without opening the devices.
 
 The run folder is made only once the devices are up, so a start that fails (an unhomed bench
-stage, `StageNotHomed`; a port another command holds, `PortBusy`; no camera) leaves none. After
-the devices open, the camera's frames must hold the sensor's bit depth: a camera that
-delivers 8-bit frames for a 12-bit `sensor.bit_depth` is refused (the depth would be lost). A
-run that ends before its last frame raises `AcquisitionStopped` (its finished frames are kept,
+stage, `StageNotHomed`; a port another command holds, `PortBusy`; no camera) leaves none. The
+camera's frames must be the profile's `sensor.shape` and `sensor.bit_depth`
+(`rig.devices.camera.check_camera_frames`): the profile's own devices are checked when the
+camera opens, before the stage homes or moves, and any opener's once they are up. A run that
+ends before its last frame raises `AcquisitionStopped` (its finished frames are kept,
 and `resume=True` continues it).
 """
 
@@ -31,7 +32,7 @@ from zcam.config.arguments import as_path, checked_bool
 from zcam.config.errors import InputError
 from zcam.config.names import option
 from zcam.config.profile import Profile, load_profile
-from zcam.rig.devices.camera import Camera
+from zcam.rig.devices.camera import Camera, check_camera_frames
 from zcam.rig.devices.factory import DeviceOpener, open_devices
 from zcam.rig.engine import Engine, FinishReason, RunState, RunStatus, StageSteps
 from zcam.rig.errors import AcquisitionStopped
@@ -66,19 +67,6 @@ def as_profile(source: ProfileSource, name: str = "profile") -> Profile:
 
 def _frame_dtype(camera: Camera, profile: Profile) -> np.dtype:
     return np.dtype(camera.dtype) if profile.plan.n_average == 1 else np.dtype(np.float32)
-
-
-def check_camera_depth(camera: Camera, profile: Profile) -> None:
-    """Refuse a camera whose integer frames cannot hold the profile's `sensor.bit_depth`."""
-    dtype = np.dtype(camera.dtype)
-    bits = profile.sensor.bit_depth
-    if dtype.kind in "ui" and 8 * dtype.itemsize < bits:
-        raise InputError(
-            f"camera {camera.name}: delivers {dtype} frames ({8 * dtype.itemsize} bits) but "
-            f"sensor.bit_depth = {bits}: the depth would be lost; use a source that keeps it "
-            f"(camera.raw = true; an image sequence is read unchanged), or set "
-            f"sensor.bit_depth = {8 * dtype.itemsize}"
-        )
 
 
 def _finish_without_devices(writer: RunWriter, out: Path, n_events: int) -> RunStatus:
@@ -139,7 +127,7 @@ def run_acquisition(
     try:
         with devices(profile, home) as rig:
             dtype = _frame_dtype(rig.camera, profile)
-            check_camera_depth(rig.camera, profile)
+            check_camera_frames(rig.camera, profile.sensor)
             if writer is None:
                 writer = RunWriter.create(out, profile, plan, rig.camera.shape, dtype)
             else:
