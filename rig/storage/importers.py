@@ -52,6 +52,7 @@ import numpy as np
 import tifffile
 
 from zcam.config.errors import InputError
+from zcam.config.names import setting
 from zcam.rig.storage.limits import check_claim, memory_budget_bytes
 
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -551,7 +552,8 @@ def folder_csv(folder: Path, mapping: Path | None) -> Path:
     found = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".csv")
     if len(found) != 1:
         raise InputError(
-            f"{folder}: expected one CSV of `file,gap_mm` rows in the folder (or --gaps-mm FILE), "
+            f"{folder}: expected one CSV of `file,gap_mm` rows in the folder (or "
+            f"{setting('gaps_mm_file', 'FILE')}), "
             f"got {len(found)}"
         )
     return found[0]

@@ -810,7 +810,10 @@ class RunWriter:
         """Make a new run folder, whole or not at all; refuse one that exists."""
         run_dir = Path(path)
         if run_dir.is_symlink() or run_dir.exists():
-            raise InputError(f"{run_dir}: already exists; choose a new --out or add --resume")
+            raise InputError(
+                f"{run_dir}: already exists; choose a new {option('out')} or add "
+                f"{setting('resume')}"
+            )
         _remove_stale_staging(run_dir)
         staging = _make_staging(run_dir)
         folder = Folder(staging)
@@ -823,7 +826,8 @@ class RunWriter:
                 os.rename(staging, run_dir)
             except OSError as exc:
                 raise InputError(
-                    f"{run_dir}: already exists; choose a new --out or add --resume"
+                    f"{run_dir}: already exists; choose a new {option('out')} or add "
+                    f"{setting('resume')}"
                     if run_dir.exists()
                     else f"{run_dir}: cannot create the run folder ({exc.strerror})"
                 ) from None
@@ -851,7 +855,7 @@ class RunWriter:
         refuse_links(run_dir)
         if record["profile"] != profile.model_dump(mode="json"):
             raise InputError(
-                f"{run_dir}: --resume needs the profile the run was started with; the given "
+                f"{run_dir}: {option('resume')} needs the profile the run was started with; the given "
                 f"profile differs (see `zcam inspect {run_dir}`)"
             )
         folder = Folder(run_dir)
