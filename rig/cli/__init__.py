@@ -58,7 +58,10 @@ FLAGS = {
     "mask_cells_file": "--mask-cells",
 }
 """The Python parameters whose flag is not `--` and the name with dashes
-(`zcam.config.arguments.command_line_names`)."""
+(`zcam.config.names.command_line_names`)."""
+
+_NUMBER = re.compile(r"^-\.?\d")
+"""A negative number, which is a value, not an option."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -120,9 +123,6 @@ class _Parser(argparse.ArgumentParser):
             close = [o for o in options if o.startswith("-" + name)][:1]
         suggestion = f"; did you mean {close[0]}?" if close else ""
         return f"unrecognized option {name}{suggestion}"
-
-
-_NUMBER = re.compile(r"^-\.?\d")
 
 
 def build_parser() -> argparse.ArgumentParser:
