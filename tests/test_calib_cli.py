@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from zcam.calib.record import Calibration
+from zcam.calib.record import Calibration, mask_sha256
 from zcam.config.errors import InputError
 from zcam.config.profile import validate_profile
 from zcam.config.sim import RenderSettings
@@ -102,6 +102,9 @@ def test_calibrate_writes_the_record_and_the_report(run_dir, tmp_path, capsys):
     np.testing.assert_allclose(cal.drift_px, expected, atol=0.05)
     np.testing.assert_allclose(cal.drift_px_at(true_gaps), expected, atol=0.1)
     assert cal.inputs["n_darks"] == 2 and cal.inputs["source_depth_mm"] == DEPTH_MM
+    mask = mask_from_settings(profile_for(6).mask)
+    assert (cal.inputs["mask"], cal.inputs["mask_pitch_mm"]) == ("mseq-2-6", 0.12)
+    assert cal.inputs["mask_sha256"] == mask_sha256(mask)
     written = {p.name for p in report.iterdir()}
     assert {"scale.png", "drift.png", "summary.json"} <= written
     assert sum(name.startswith("residual_") for name in written) == 3
