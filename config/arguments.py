@@ -5,7 +5,8 @@ are its parameters, with the value types of `config.base` (DESIGN.md §8): `"0.5
 not a number, 2.5 is not an integer, 1 reads as 1.0. A wrong value is an `InputError`, one line
 per parameter, `NAME: expected …, got …`, with the value as Python writes it. A parameter that
 takes one of several forms (a depth, or one depth per run) says so in its field's
-`description`, which the line quotes instead of each form's complaint. A path argument is a `str`
+`description`, which the line quotes instead of each form's complaint. A numpy scalar or array
+counts as the number or list it holds (`np.int64(30)` is an integer, `np.float64(2.5)` is not). A path argument is a `str`
 or an `os.PathLike` (`PathArgument` in a model, `as_path` alone).
 """
 
@@ -64,9 +65,21 @@ class Arguments(BaseModel):
     def checked(cls, **values: Any) -> Self:
         """The arguments validated, or InputError with one line per wrong parameter."""
         try:
-            return cls.model_validate(values)
+            return cls.model_validate({name: _plain(value) for name, value in values.items()})
         except pydantic.ValidationError as exc:
             raise InputError("\n".join(_lines(cls, exc, values))) from None
+
+
+def _plain(value: Any) -> Any:
+    """A numpy scalar or array as the Python number or list it holds (`tolist`), so that
+    `np.int64(30)` is an integer and `np.arange(3)` a list, also inside a list or a tuple;
+    anything else as it is."""
+    if isinstance(value, list):
+        return [_plain(item) for item in value]
+    if isinstance(value, tuple):
+        return tuple(_plain(item) for item in value)
+    tolist = getattr(value, "tolist", None)
+    return tolist() if callable(tolist) and not isinstance(value, str | bytes) else value
 
 
 _PYTHON_WORDS = (

@@ -342,3 +342,21 @@ def test_calibration_write_refuses_an_existing_file_and_a_missing_folder(tmp_pat
     second.write(path, overwrite=True)
     assert zcam.Calibration.read(path).inputs == {"note": "the second"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["calibration.json", "run"]
+
+
+def test_numpy_numbers_count_as_the_numbers_they_hold():
+    from zcam.rig.workflows.reconstruct import check_options
+
+    options = check_options(
+        iterations=np.int64(30),
+        lambda_rel=np.float32(0.5),
+        planes=np.arange(3),
+        roi_px=(np.int64(2), 0, 8, 8),
+        depth_range_mm=np.array([5.0, 10.0]),
+    )
+    assert (options.iterations, options.lambda_rel, options.planes) == (30, 0.5, [0, 1, 2])
+    assert (options.roi_px, options.depth_range_mm) == ((2, 0, 8, 8), (5.0, 10.0))
+    with pytest.raises(zcam.InputError, match=r"^iterations: expected an integer, got 30.0$"):
+        check_options(iterations=np.float64(30))
+    with pytest.raises(zcam.InputError, match=r"^binning: expected an integer, got True$"):
+        check_options(binning=np.bool_(True))

@@ -53,16 +53,13 @@ ProfileSource = Profile | str | Path
 """A validated profile, a bundled profile's name, or the path of a profile file."""
 
 
-def as_profile(source: ProfileSource, name: str = "profile") -> Profile:
+def as_profile(source: ProfileSource) -> Profile:
     """`source` as a validated profile (InputError naming the file when it is not one, or the
-    parameter `name` when it is neither a Profile nor a path)."""
-    return (
-        source
-        if isinstance(source, Profile)
-        else load_profile(
-            as_path(name, source, "a Profile, a bundled profile's name or a profile file")
-        )
-    )
+    parameter `profile` when it is neither a Profile nor a path)."""
+    if isinstance(source, Profile):
+        return source
+    what = "a Profile, a bundled profile's name or a profile file"
+    return load_profile(as_path("profile", source, what))
 
 
 def _frame_dtype(camera: Camera, profile: Profile) -> np.dtype:

@@ -176,7 +176,8 @@ def _sources(run_or_runs: RunSource | Sequence[RunSource]) -> list[RunSource]:
         )
     if len(sources) not in (1, 2):
         raise InputError(
-            f"runs: expected one point-source run, or two at different depths; got {len(sources)}"
+            f"run_or_runs: expected one point-source run, or two at different depths; got "
+            f"{len(sources)}"
         )
     return list(sources)
 
