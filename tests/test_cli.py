@@ -194,8 +194,12 @@ def test_json_after_a_command_without_it_is_refused_like_before_it(tmp_path, cap
         (["config", "show", "sim", "--jsn"], "option --jsn; did you mean --json?"),
     ],
 )
-def test_an_unknown_or_abbreviated_option_is_named_with_its_close_match(capsys, argv, message):
+def test_an_unknown_or_abbreviated_option_is_named_with_its_close_match(
+    capsys, tmp_path, monkeypatch, argv, message
+):
+    monkeypatch.chdir(tmp_path)  # where an abbreviation taken for its option would write
     assert message in _refusal(capsys, argv)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_no_parser_accepts_abbreviations():
