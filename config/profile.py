@@ -28,6 +28,7 @@ import pydantic
 from pydantic import Field, model_validator
 from pydantic.fields import FieldInfo
 
+from zcam.config.arguments import as_path
 from zcam.config.base import Settings, Text
 from zcam.config.camera import (
     CAMERA_BACKENDS,
@@ -177,7 +178,9 @@ def load_profile(name_or_path: str | Path) -> Profile:
 
     Relative paths in it resolve against the profile file's folder.
     """
-    path = resolve_profile_path(name_or_path)
+    path = resolve_profile_path(
+        as_path("name_or_path", name_or_path, "a bundled profile's name or a profile file")
+    )
     text = read_profile_text(path)
     return parse_profile(text, source=path.name, base_dir=path.parent)
 

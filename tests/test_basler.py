@@ -45,7 +45,12 @@ from zcam.rig.devices.basler_camera import (  # noqa: E402
     select_device,
     write_emulator_image,
 )
-from zcam.rig.devices.camera import Camera, Reporting, Shutter  # noqa: E402
+from zcam.rig.devices.camera import (  # noqa: E402
+    Camera,
+    Reporting,
+    Shutter,
+    check_camera_frames,
+)
 from zcam.rig.devices.factory import Devices, grbl_emulator_settings, open_camera  # noqa: E402
 from zcam.rig.devices.simulated import SimulatedCamera, open_sim_rig  # noqa: E402
 from zcam.rig.errors import CameraError  # noqa: E402
@@ -468,6 +473,7 @@ class RenderedFrames:
         self.virtual, self.basler, self.image = virtual, basler, image
         self.name = basler.name
 
+    live = True
     shape = property(lambda self: self.basler.shape)
     dtype = property(lambda self: self.basler.dtype)
     frame_counter = property(lambda self: self.basler.frame_counter)
@@ -632,5 +638,8 @@ def test_the_bench_template_filled_in_opens_its_camera(tmp_path: Path) -> None:
         frame = camera.capture(raw=True)
     assert frame.shape == (48, 64) and frame.dtype == np.uint16
     whole = parse_profile(filled.replace("roi_px = [0, 0, 64, 48]", ""), source="rig.toml")
-    with pytest.raises(InputError, match=r"sensor.shape: \[48, 64\], but basler .* delivers "):
-        open_camera(whole).open()  # the emulator's whole sensor is 4096 × 4096
+    with (
+        open_camera(whole) as camera,
+        pytest.raises(InputError, match=r"delivers 4096×4096 frames but sensor.shape = \[48, 64\]"),
+    ):
+        check_camera_frames(camera, whole.sensor)  # the emulator's whole sensor, 4096 × 4096

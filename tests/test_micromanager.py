@@ -32,6 +32,7 @@ from zcam.config.errors import InputError  # noqa: E402
 from zcam.config.optics import SensorSettings  # noqa: E402
 from zcam.config.profile import ProfileError, load_profile, validate_profile  # noqa: E402
 from zcam.rig import cli  # noqa: E402
+from zcam.rig.devices.camera import check_camera_frames  # noqa: E402
 from zcam.rig.devices.factory import grbl_emulator_settings, open_camera  # noqa: E402
 from zcam.rig.devices.micromanager_camera import MicroManagerCameraDriver  # noqa: E402
 from zcam.rig.errors import CameraError  # noqa: E402
@@ -354,14 +355,13 @@ def test_open_camera_makes_the_micromanager_driver(tmp_path: Path) -> None:
 
 
 def test_a_frame_that_is_not_the_sensors_shape_is_refused(tmp_path: Path) -> None:
+    sensor = SensorSettings(shape=(50, 64), bit_depth=16)
     block = MicroManagerCamera(config_file=cfg(tmp_path, CAMERA_CFG))
-    camera = MicroManagerCameraDriver(block, SensorSettings(shape=(50, 64), bit_depth=16))
-    with pytest.raises(
-        InputError,
-        match=r"sensor.shape: \[50, 64\], but rig.cfg leaves camera "
-        r"'Camera' giving 48×64 frames",
+    with (
+        MicroManagerCameraDriver(block, sensor) as camera,
+        pytest.raises(InputError, match=r"delivers 48×64 frames but sensor.shape = \[50, 64\]"),
     ):
-        camera.open()
+        check_camera_frames(camera, sensor)
 
 
 def test_the_bench_template_lists_every_value_to_fill_in(

@@ -1,9 +1,12 @@
 """`zcam plan PROFILE`: a dry run of the acquisition plan; nothing is opened or moved.
 
 Prints every event (dark frames first, then the frames in the approach order), the soft-limit
-check and the duration estimate; `--json` gives the same as data. `--useq FILE` also writes the
-plan as a useq-schema MDASequence (JSON: z positions in µm, exposure in ms, zcam's own values
-under metadata.zcam) for pymmcore-plus and Micro-Manager tools (the `micromanager` extra).
+check and the duration estimate, with the speed and acceleration it assumes: the slower of the
+profile's and the controller's where `[stage.controller_settings]` states them (`$112`, `$122`
+for a GRBL Z axis; `zcam plan` never opens the port); `--json` gives the same as data.
+`--useq FILE` also writes the plan as a useq-schema MDASequence (JSON: z positions in µm,
+exposure in ms, zcam's own values under metadata.zcam) for pymmcore-plus and Micro-Manager
+tools (the `micromanager` extra).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from typing import Any
 
 def _command(args: argparse.Namespace) -> int:
     from zcam.config.profile import load_profile, problems_of, profile_source
-    from zcam.rig.plan import checked_plan, plan_summary
+    from zcam.rig.plan import checked_plan, plan_summary, stage_motion
 
     profile = load_profile(args.profile)
     with problems_of(profile_source(args.profile)):
@@ -35,7 +38,10 @@ def _command(args: argparse.Namespace) -> int:
         )
     low, high = plan.soft_limits_mm
     print(f"limits: ok, every target and approach inside [{low}, {high}] mm")
-    print(f"estimate: {summary['estimate_s']:.2f} s for {len(plan.events)} events")
+    print(
+        f"estimate: {summary['estimate_s']:.2f} s for {len(plan.events)} events, moving at "
+        f"{stage_motion(profile.stage).describe()}"
+    )
     if args.useq is not None:
         print(f"useq: MDASequence of {len(plan.frames)} z positions written to {summary['useq']}")
     return 0

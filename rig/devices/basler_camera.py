@@ -8,8 +8,8 @@ interest (GenICam's Width/Height/OffsetX/OffsetY are in binned pixels, so the pr
 `roi_px`, in sensor pixels, is divided by the binning), the pixel format, gain, black level
 (automatic exposure and gain switched off), the trigger, and for pylon's camera emulator its
 image files. A pixel format the device does not offer is refused (`InputError`) naming the
-formats it offers, and so is a frame that is not `sensor.shape`, before the stage moves (the
-factory opens the camera before homing). A
+formats it offers, before the stage moves (the factory opens the camera, and checks its frames
+against `[sensor]`, before homing). A
 Mono8 frame is uint8; Mono10 to Mono16 are uint16 holding the format's bits, never reduced.
 
 Exposure is in seconds, set as ExposureTime (µs; ExposureTimeAbs on older GigE models) and
@@ -149,7 +149,6 @@ class BaslerCameraDriver(CameraBase):
         super().__init__(f"basler {chosen}", settings.frame_timeout_s)
         self.settings = settings
         self.pixel_format = settings.format_for(sensor)
-        self.sensor_shape = tuple(sensor.shape)
         self._camera: Any = None
         self._info: Any = None
         self._stream = 0
@@ -172,11 +171,6 @@ class BaslerCameraDriver(CameraBase):
         self._gain = float(gain.Value) if gain is not None else float("nan")
         self._start()
         rows, columns = int(camera.Height.Value), int(camera.Width.Value)
-        if (rows, columns) != self.sensor_shape:
-            raise InputError(
-                f"sensor.shape: {list(self.sensor_shape)}, but {self.name} delivers {rows}×{columns} "
-                "frames (rows × columns): set sensor.shape, or camera.roi_px and camera.binning"
-            )
         bit_depth = MONO_FORMATS[self.pixel_format]
         dtype = np.dtype(np.uint8 if bit_depth == 8 else np.uint16)
         return FrameFormat((rows, columns), dtype, bit_depth)

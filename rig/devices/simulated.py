@@ -83,6 +83,10 @@ class SimulatedCamera(CameraBase):
         super().__init__(camera.name, frame_timeout_s)
         self.virtual = camera
 
+    @property
+    def live(self) -> bool:
+        return self.virtual.live
+
     def _do_open(self) -> FrameFormat:
         self.virtual.open()
         self._exposure_s = self.virtual.exposure()

@@ -8,7 +8,9 @@ Formats (`detect_format` picks one from the path):
   stated units (absent units: µm, the OME default for lengths and Micro-Manager's stage unit).
   `PositionZ` is a stage reading, not a gap: `zcam import` maps it through the profile's
   geometry D = D0 + g·s. A file written by `zcam export` also carries every plane's gap in its
-  Description (JSON under the key "zcam"), which is read as the gaps.
+  Description (JSON under the key "zcam"), which is read as the gaps; the export of a volume
+  (its Description holds the volume's axes instead) is refused: its planes are depths of a
+  reconstruction, not frames.
 - `tiff`: a plain multi-page TIFF, one frame per page; gaps come from a CSV.
 - `npz`: a numpy archive laid out like ../shared/fixtures/fig5: `frames` (N, H, W), `gaps_mm`
   (N,), and when present `pixel_pitch_mm`, `mask_cells`, `mask_pitch_mm`.
@@ -50,6 +52,7 @@ import numpy as np
 import tifffile
 
 from zcam.config.errors import InputError
+from zcam.config.names import option, setting
 from zcam.rig.storage.limits import check_claim, memory_budget_bytes
 
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -439,16 +442,32 @@ def _ome_plane_values(
     )
 
 
-def _zcam_export_gaps(
-    description: ET.Element | None, n_planes: int, path: Path
-) -> np.ndarray | None:
-    """Gaps stored by `zcam export` in the image Description, or None for other files."""
+def _zcam_export(description: ET.Element | None) -> dict[str, Any]:
+    """What `zcam export` stored under "zcam" in the image Description ({} for other files)."""
     text = (description.text or "") if description is not None else ""
     try:
         stored = json.loads(text).get("zcam", {}) if text.lstrip().startswith("{") else {}
     except (json.JSONDecodeError, AttributeError):
-        return None
-    gaps = stored.get("gaps_mm") if isinstance(stored, dict) else None
+        return {}
+    return stored if isinstance(stored, dict) else {}
+
+
+def refuse_volume_export(description: ET.Element | None, path: Path) -> None:
+    """Refuse an OME-TIFF that `zcam export` wrote from a volume folder (its Description holds
+    the volume's axes and no gaps): its planes are depths of a reconstruction, not frames."""
+    stored = _zcam_export(description)
+    if "axes" in stored and "gaps_mm" not in stored:
+        raise InputError(
+            f"{path}: a volume reconstructed by zcam (exported from a volume folder), not a "
+            "z-stack of frames; import the frames it came from (zcam export RUN writes them)"
+        )
+
+
+def _zcam_export_gaps(
+    description: ET.Element | None, n_planes: int, path: Path
+) -> np.ndarray | None:
+    """Gaps stored by `zcam export` in the image Description, or None for other files."""
+    gaps = _zcam_export(description).get("gaps_mm")
     if gaps is None:
         return None
     gaps = np.asarray(gaps, dtype=np.float64)
@@ -466,6 +485,7 @@ def read_ome_tiff(path: Path) -> SourceStack:
             root = ET.fromstring(tif.ome_metadata or "")
         except ET.ParseError as exc:
             raise InputError(f"{path}: cannot parse the OME-XML ({exc})") from None
+        refuse_volume_export(root.find(".//ome:Image/ome:Description", _ome_namespace(root)), path)
         series = tif.series[0]
         check_claim(
             math.prod(series.shape) * np.dtype(series.dtype).itemsize, str(path), "its first image"
@@ -532,7 +552,8 @@ def folder_csv(folder: Path, mapping: Path | None) -> Path:
     found = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".csv")
     if len(found) != 1:
         raise InputError(
-            f"{folder}: expected one CSV of `file,gap_mm` rows in the folder (or --gaps-mm FILE), "
+            f"{folder}: expected one CSV of `file,gap_mm` rows in the folder (or "
+            f"{setting('gaps_mm_file', 'FILE')}), "
             f"got {len(found)}"
         )
     return found[0]
@@ -629,36 +650,37 @@ def read_useq_positions(path: Path, n_planes: int) -> tuple[np.ndarray, np.ndarr
     `n_planes` planes with a z position each (µm, Micro-Manager's stage unit); the exposure is
     the events' (ms), else the setup event's.
     """
+    where = f"{option('useq_file')} {path}"
     try:
         import useq
     except ModuleNotFoundError:
         raise InputError(
-            f"--useq {path}: needs useq-schema, which is not installed here: "
+            f"{where}: needs useq-schema, which is not installed here: "
             "pip install 'zcam[micromanager]'"
         ) from None
     try:
         if path.stat().st_size > MAX_SEQUENCE_BYTES:
-            raise InputError(f"--useq {path}: expected an MDASequence (JSON) of at most 16 MiB")
+            raise InputError(f"{where}: expected an MDASequence (JSON) of at most 16 MiB")
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"--useq {path}: cannot read as a text file ({exc})") from None
+        raise InputError(f"{where}: cannot read as a text file ({exc})") from None
     try:
         sequence = useq.MDASequence.model_validate_json(text)
     except ValueError as exc:
         first = str(exc).splitlines()
         detail = first[1] + ": " + first[2].strip() if len(first) > 2 else str(exc)
-        raise InputError(f"--useq {path}: not a useq-schema MDASequence ({detail})") from None
+        raise InputError(f"{where}: not a useq-schema MDASequence ({detail})") from None
     extra = {axis: size for axis, size in sequence.sizes.items() if axis != "z" and size > 1}
     if extra:
         raise InputError(
-            f"--useq {path}: expected one z-stack, got axes {dict(sequence.sizes)} (sizes > 1 "
+            f"{where}: expected one z-stack, got axes {dict(sequence.sizes)} (sizes > 1 "
             f"besides z: {', '.join(extra)})"
         )
     events = list(sequence)
     positions = [(int(e.index.get("z", 0)), e.z_pos) for e in events if e.z_pos is not None]
     if len(events) != n_planes or len(positions) != n_planes:
         raise InputError(
-            f"--useq {path}: expected {n_planes} events with a z position, one per plane of "
+            f"{where}: expected {n_planes} events with a z position, one per plane of "
             f"the source, got {len(events)} ({len(positions)} with one)"
         )
     stage_mm = np.full(n_planes, np.nan)

@@ -71,8 +71,10 @@ import numpy.typing as npt
 import zarr
 import zarr.codecs
 
+from zcam.config.arguments import as_path
 from zcam.config.errors import InputError
 from zcam.config.files import fsync_path, software_version
+from zcam.config.names import option, setting
 from zcam.config.profile import Profile, validate_profile
 from zcam.rig.errors import DamagedRun, InvalidFrame, StorageError
 from zcam.rig.plan import CheckedPlan, Event
@@ -551,7 +553,7 @@ class Run:
         return DamagedRun(
             f"{self.path}: {len(damage)} of {planned} planned frames cannot be used: "
             f"{describe_damage(damage)}; `zcam inspect {self.path}` lists them, "
-            "--allow-damaged skips them",
+            f"{setting('allow_damaged')} skips them",
             [str(d) for d in damage],
         )
 
@@ -584,8 +586,8 @@ class Run:
         if status == "running":
             return "not taken yet (the run is still acquiring)"
         if status == "completed":
-            return "no journal line (cut off; --resume takes it again)"
-        return f"not taken (the run is {status}; --resume takes it)"
+            return f"no journal line (cut off; {setting('resume')} takes it again)"
+        return f"not taken (the run is {status}; {setting('resume')} takes it)"
 
     def verified(self, allow_damaged: bool = False) -> Run:
         """This run with every frame and dark read and checked, and every planned one present.
@@ -663,7 +665,7 @@ def open_run(path: str | Path) -> Run:
     InputError
         `path` is not a run folder zcam can read; the message names the file.
     """
-    run_dir = Path(path)
+    run_dir = as_path("path", path, "a run folder")
     record = read_record(run_dir)
     refuse_links(run_dir)
     profile = validate_profile(record["profile"], source=f"{run_dir / RECORD_NAME}: profile")
@@ -710,7 +712,9 @@ def leftover_folder(path: Path) -> bool:
 def remove_leftover(path: Path) -> None:
     """Remove a `leftover_folder` (and nothing else)."""
     if not leftover_folder(path):
-        raise InputError(f"{path}: already exists; choose a new --out or add --resume")
+        raise InputError(
+            f"{path}: already exists; choose a new {option('out')} or add {setting('resume')}"
+        )
     shutil.rmtree(path)
 
 
@@ -725,7 +729,10 @@ def check_new_run_folder(path: Path) -> None:
     parent = path.absolute().parent
     if path.is_symlink() or path.exists():
         kind = "a file" if path.is_file() else "a folder"
-        raise InputError(f"{path}: already exists ({kind}); choose a new --out or add --resume")
+        raise InputError(
+            f"{path}: already exists ({kind}); choose a new {option('out')} or add "
+            f"{setting('resume')}"
+        )
     if not parent.exists():
         raise InputError(f"{path}: parent folder {parent} does not exist")
     if not parent.is_dir():
@@ -803,7 +810,10 @@ class RunWriter:
         """Make a new run folder, whole or not at all; refuse one that exists."""
         run_dir = Path(path)
         if run_dir.is_symlink() or run_dir.exists():
-            raise InputError(f"{run_dir}: already exists; choose a new --out or add --resume")
+            raise InputError(
+                f"{run_dir}: already exists; choose a new {option('out')} or add "
+                f"{setting('resume')}"
+            )
         _remove_stale_staging(run_dir)
         staging = _make_staging(run_dir)
         folder = Folder(staging)
@@ -816,7 +826,8 @@ class RunWriter:
                 os.rename(staging, run_dir)
             except OSError as exc:
                 raise InputError(
-                    f"{run_dir}: already exists; choose a new --out or add --resume"
+                    f"{run_dir}: already exists; choose a new {option('out')} or add "
+                    f"{setting('resume')}"
                     if run_dir.exists()
                     else f"{run_dir}: cannot create the run folder ({exc.strerror})"
                 ) from None
@@ -844,7 +855,7 @@ class RunWriter:
         refuse_links(run_dir)
         if record["profile"] != profile.model_dump(mode="json"):
             raise InputError(
-                f"{run_dir}: --resume needs the profile the run was started with; the given "
+                f"{run_dir}: {option('resume')} needs the profile the run was started with; the given "
                 f"profile differs (see `zcam inspect {run_dir}`)"
             )
         folder = Folder(run_dir)
