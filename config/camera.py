@@ -6,10 +6,10 @@ unit, which `exposure_unit` names: `seconds`, `v4l2_100us` (Linux V4L2's exposur
 camera takes microseconds and Micro-Manager milliseconds; their drivers convert.
 
 Every camera block has `frame_timeout_s` and `discard_frames`; a block that bins has `binning`,
-the sensor pixels per delivered pixel and axis (1 for a block without one), and the pitch of the
-stored frames is `sensor.pixel_pitch_mm · binning` (`Profile.frame_pixel_pitch_mm`). A block checks
-itself against the `[sensor]` block (`check_sensor`: a Basler pixel format that would lose the
-sensor's bit depth, a region of interest that does not give `sensor.shape`).
+the sensor pixels per delivered pixel and axis (1 for a block without one), and the pitch of
+the stored frames is `sensor.pixel_pitch_mm · binning` (`Profile.frame_pixel_pitch_mm`). A
+block checks itself against the `[sensor]` block (`check_sensor`: a Basler pixel format that
+does not hold the sensor's bit depth, a region of interest that does not give `sensor.shape`).
 
 The registry (`CAMERA_BACKENDS`) is the one place that knows the camera kinds: each
 `CameraBackend` declares its kind, its settings model, its driver (a `module:Class` path,
