@@ -56,6 +56,7 @@ FLAGS = {
     "lambda_rel": "--lambda",
     "gaps_mm_file": "--gaps-mm",
     "mask_cells_file": "--mask-cells",
+    "useq_file": "--useq",
 }
 """The Python parameters whose flag is not `--` and the name with dashes
 (`zcam.config.names.command_line_names`)."""
