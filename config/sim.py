@@ -251,8 +251,9 @@ class StageFaults(Settings):
     default and means what the same field of `zcam.sim.faults.Faults` means: `drop_reply_to`,
     `corrupt_reply_to` (the byte `corrupt_byte` of that reply altered), `reply_delay_s` (every
     reply late by that many wall-clock seconds), `stall_on_move` (the Nth motion command stalls
-    after `stall_fraction` of its distance), `reset_at` (a power cycle on that command) and
-    `disconnect_after` (the cable pulled after that reply). `zcam sim serve --faults` takes the
+    after `stall_fraction` of its distance), `reset_at` (a power cycle on that command),
+    `reset_before` (a power cycle just before it, which then runs) and `disconnect_after` (the
+    cable pulled after that reply). `zcam sim serve --faults` takes the
     same keys as `KEY=VALUE,...`.
     """
 
@@ -263,6 +264,7 @@ class StageFaults(Settings):
     stall_on_move: PositiveInt | None = None
     stall_fraction: Annotated[PositiveFloat, Field(lt=1.0)] = 0.5
     reset_at: PositiveInt | None = None
+    reset_before: PositiveInt | None = None
     disconnect_after: PositiveInt | None = None
 
     @classmethod

@@ -28,6 +28,13 @@ travels toward the mask and any geometry that brings the gap below `geometry.min
 A GRBL controller positions in whole steps: `GrblStage.quantize_mm` rounds a stage reading to the
 step grid through home (as GRBL rounds a target, half away from zero), and the read-back
 tolerance must be at least one step.
+
+Homing or none (GRBL, DESIGN.md §6). `homing = "cycle"` (the default) says the rig has a homing
+switch and the controller runs `$H` (`$22=1`); its positions are trusted only once a homing cycle
+has run since the controller's last reset. `homing = "none"` says it has none: the controller
+must have `$22=0`, nothing is homed, and every reading is MPos, relative to where the carriage
+was when the controller last powered up or reset (reading 0 there); the home keys are then not
+used. `zcam acquire` refuses such a stage unless `acquire_without_homing = true` confirms it.
 """
 
 from __future__ import annotations
@@ -57,6 +64,7 @@ if TYPE_CHECKING:
 
 SIM_PORT = "sim"
 PLACEHOLDER = "FILL IN"
+NO_HOMING = "none"
 _HOMING_KEYS = ("home_direction", "home_position_mm")
 
 
@@ -157,6 +165,8 @@ class _StageCommon(Settings):
 
     @model_validator(mode="after")
     def _home_beyond_the_soft_limits(self) -> _StageCommon:
+        if not self.homes:
+            return self
         low, high = self.soft_limits_mm
         far = high if self.home_sign > 0 else low
         if self.home_sign * (self.home_reading_mm - far) < 0:
@@ -170,6 +180,11 @@ class _StageCommon(Settings):
             f"(home_direction {self.home_direction!r}: the sensor visits only positions "
             f"between the mask and home), got {self.home_position_mm}"
         )
+
+    @property
+    def homes(self) -> bool:
+        """Whether the stage has a homing cycle (a GRBL stage with `homing = "none"` has not)."""
+        return True
 
     @property
     def home_sign(self) -> int:
@@ -223,12 +238,18 @@ class GrblStage(_StageCommon):
     settings the rig's controller holds, as `"$22" = 1`: the driver refuses a controller that
     differs, and the emulator (`port = "sim"`) starts with them. Stage readings map to GRBL's
     machine position by an offset fixed by the homing settings (DESIGN.md §6).
+
+    `homing` is "cycle" (a homing switch, `$22=1`) or "none" (no switch, `$22=0`: readings are
+    MPos, relative to the carriage at the controller's last power-up or reset); with "none",
+    `acquire_without_homing = true` lets `zcam acquire` run on such readings.
     """
 
     kind: Literal["grbl"] = "grbl"
     axis: Literal["X", "Y", "Z"] = "Z"
     steps_per_mm: PositiveFloat = 800.0
     controller_settings: dict[str, Finite] = Field(default_factory=dict)
+    homing: Literal["cycle", "none"] = "cycle"
+    acquire_without_homing: Bool = False
 
     @field_validator("axis", "steps_per_mm", mode="before")
     @classmethod
@@ -247,8 +268,41 @@ class GrblStage(_StageCommon):
 
     @model_validator(mode="after")
     def _bench_fields(self) -> GrblStage:
-        self._require_for_bench("soft_limits_mm", "steps_per_mm", *_HOMING_KEYS)
+        homing_keys = _HOMING_KEYS if self.homes else ()
+        self._require_for_bench("soft_limits_mm", "steps_per_mm", *homing_keys)
         return self
+
+    @model_validator(mode="after")
+    def _homing_consistent(self) -> GrblStage:
+        if self.acquire_without_homing and self.homes:
+            raise ValueError(
+                'acquire_without_homing: only with homing = "none" (a stage with a homing '
+                "cycle is homed before it acquires: zcam acquire --home)"
+            )
+        numbered = self.controller_settings_by_number()
+        homing_setting = numbered.get(22)
+        if homing_setting is not None and bool(homing_setting) != self.homes:
+            raise ValueError(
+                f'controller_settings: $22={homing_setting:g} contradicts homing = "{self.homing}" '
+                f"(a homing cycle needs $22=1; none needs $22=0)"
+            )
+        if not self.homes and numbered.get(20):
+            raise ValueError(
+                "controller_settings: $20=1 (soft limits) needs homing ($22=1), which homing = "
+                '"none" rules out; GRBL refuses it (error:10)'
+            )
+        return self
+
+    @property
+    def homes(self) -> bool:
+        """Whether the stage has a homing cycle (`homing = "cycle"`)."""
+        return self.homing != NO_HOMING
+
+    @property
+    def reference_reading_mm(self) -> float:
+        """The reading of the step grid's origin: home with a homing cycle, else the carriage
+        at the controller's last power-up or reset (reading 0, MPos 0)."""
+        return self.home_reading_mm if self.homes else 0.0
 
     @model_validator(mode="after")
     def _consistent_with_the_controller(self) -> GrblStage:
@@ -260,7 +314,9 @@ class GrblStage(_StageCommon):
             )
         derived = self.derived_controller_settings()
         for number, value in self.controller_settings_by_number().items():
-            if number == 23:
+            if number == 22:
+                continue  # _homing_consistent names the homing key
+            if number == 23 and 23 in derived:
                 bit = 1 << self.axis_index
                 if (int(value) & bit) != (int(derived[23]) & bit):
                     raise ValueError(
@@ -284,11 +340,15 @@ class GrblStage(_StageCommon):
         return {int(key[1:]): value for key, value in self.controller_settings.items()}
 
     def derived_controller_settings(self) -> dict[int, float]:
-        """The `$` settings the profile's own keys fix: steps per mm, pull-off, homing direction
-        bit of the axis ($23 holds one bit per axis, set for homing toward negative)."""
+        """The `$` settings the profile's own keys fix: steps per mm, and with a homing cycle
+        homing enabled ($22=1), the pull-off and the homing direction bit of the axis ($23
+        holds one bit per axis, set for homing toward negative); without one, homing disabled."""
         i = self.axis_index
+        if not self.homes:
+            return {100 + i: self.steps_per_mm, 22: 0.0}
         return {
             100 + i: self.steps_per_mm,
+            22: 1.0,
             27: self.homing_pulloff_mm,
             23: (1 << i) if self.home_sign < 0 else 0,
         }
@@ -299,9 +359,11 @@ class GrblStage(_StageCommon):
         return 1.0 / self.steps_per_mm
 
     def quantize_mm(self, reading_mm: float) -> float:
-        """The reading GRBL reaches for a target: whole steps from home, half away from zero."""
-        home = self.home_reading_mm
-        return home + round_half_away((reading_mm - home) * self.steps_per_mm) / self.steps_per_mm
+        """The reading GRBL reaches for a target: whole steps from home (or from the power-up
+        position without homing), half away from zero."""
+        origin = self.reference_reading_mm
+        steps = round_half_away((reading_mm - origin) * self.steps_per_mm)
+        return origin + steps / self.steps_per_mm
 
 
 class ZaberStage(_StageCommon):
@@ -390,7 +452,7 @@ def check_homing_geometry(
             )
     if isinstance(stage, ZaberStage) and geometry.gap_per_stage_mm > 0:
         _check_zaber_homes_clear_of_the_mask(stage, geometry)
-    elif stage.home_sign * geometry.gap_per_stage_mm < 0:
+    elif stage.homes and stage.home_sign * geometry.gap_per_stage_mm < 0:
         away = "positive" if geometry.gap_per_stage_mm > 0 else "negative"
         raise ValueError(
             f"stage.home_direction: {stage.home_direction!r} homes toward the mask "

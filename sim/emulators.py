@@ -11,10 +11,15 @@ from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 CONTROLLERS = ("grbl", "zaber")
 
 
-def make_emulator(kind: str, time_scale: float = 1.0, faults: Faults | None = None) -> PtyDevice:
-    """A stopped emulator of `kind` (`grbl` or `zaber`) with default settings and `faults`."""
+def make_emulator(
+    kind: str, time_scale: float = 1.0, faults: Faults | None = None, auto_reset: bool = True
+) -> PtyDevice:
+    """A stopped emulator of `kind` (`grbl` or `zaber`) with default settings and `faults`;
+    `auto_reset=False` makes the GRBL board one whose port opening does not reset it."""
     if kind == "grbl":
-        return GrblEmulator(GrblEmulatorSettings(time_scale=time_scale), faults)
+        return GrblEmulator(
+            GrblEmulatorSettings(time_scale=time_scale, auto_reset=auto_reset), faults
+        )
     if kind == "zaber":
         return ZaberEmulator(ZaberEmulatorSettings(time_scale=time_scale), faults)
     raise InputError(f"controller: expected one of {', '.join(CONTROLLERS)}, got {kind!r}")

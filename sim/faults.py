@@ -17,6 +17,11 @@ Commands are counted from 1 as complete received lines; real-time bytes (GRBL `?
 - `reset_at=N`: the controller power-cycles on receiving command N, which is discarded: its
   position reads 0 again while the carriage stays put. GRBL prints its banner mid-session (and
   its alarm lock if homing is enabled); Zaber sets WR (no reference).
+- `reset_before=N`: the controller power-cycles just before command N arrives, then receives
+  N whole after its boot and executes it: a reset a moment before a line was sent (a brown-out,
+  a DTR toggle), which the sender learns only from the banner that its reply follows. GRBL with
+  `$22=0` then runs a motion line from its new zero; with `$22=1` it answers error:9. A Zaber
+  sets WR and runs it.
 - `disconnect_after=N`: the cable is pulled right after the reply to command N: nothing received
   later is acted on and nothing more is sent; once the driver has read that reply the pty
   master closes, so its next read or write fails. `replug()` on the emulator plugs it back in
@@ -51,6 +56,7 @@ class Faults:
     stall_on_move: int | None = None
     stall_fraction: float = 0.5
     reset_at: int | None = None
+    reset_before: int | None = None
     disconnect_after: int | None = None
 
     def __post_init__(self) -> None:
@@ -59,6 +65,7 @@ class Faults:
             "corrupt_reply_to",
             "stall_on_move",
             "reset_at",
+            "reset_before",
             "disconnect_after",
         ):
             _check_index(name, getattr(self, name))
@@ -103,6 +110,9 @@ class FaultState:
 
     def resets_at(self, command: int) -> bool:
         return command == self.faults.reset_at
+
+    def resets_before(self, command: int) -> bool:
+        return command == self.faults.reset_before
 
     def disconnects_after(self, command: int) -> bool:
         return command == self.faults.disconnect_after

@@ -7,19 +7,25 @@ order, after any `[...]` or `$` lines it prints. Before a line is parsed, spaces
 characters, `(...)` and `;` comments and `/` are dropped and letters are upper-cased; a line of
 more than 79 kept characters answers error:11. Replies end with `\\r\\n`. Real-time bytes are
 taken out of the stream wherever they appear and acted on at once: `?` status report, `!` feed
-hold, `~` cycle start, 0x18 soft reset, 0x85 jog cancel (0x80-0xFF otherwise are swallowed).
+hold, `~` cycle start, 0x18 soft reset, 0x85 jog cancel, and the overrides: 0x90-0x94 feed (reset,
+±10 %, ±1 %, within 10-200 %), 0x95-0x97 rapid (100, 50, 25 %), 0x99-0x9D spindle (as feed); the
+other bytes 0x80-0xFF (the accessory toggles among them) are swallowed.
 
 Behaviour emulated (each is the firmware's):
 - Power-up: the banner `\\r\\nGrbl 1.1h ['$' for help]\\r\\n` after a `boot_s` window in which
   received bytes are lost. With `auto_reset` (default, as an Arduino) opening the port powers the
   board up again, losing the position; without it the machine keeps its state between
-  connections: position, modal state (G20), a feed hold, an alarm, a move still running. With
-  homing enabled (`$22=1`) the machine powers up locked in Alarm (`[MSG:'$H'|'$X' to unlock]`),
-  else Idle, running the startup lines (`$N0`, `$N1`, each answered `>line:ok`).
+  connections: position, modal state (G20), the overrides, a feed hold, an alarm, a move still
+  running. With homing enabled (`$22=1`) the machine powers up locked in Alarm (`[MSG:'$H'|'$X'
+  to unlock]`), else Idle, running the startup lines (`$N0`, `$N1`, each answered `>line:ok`).
+  `power_cycle()` is a brown-out (or a DTR toggle, which resets an Arduino) at any moment: the
+  motion halts, the position is lost, and the banner follows the boot window.
 - Settings: stock GRBL 1.1h defaults (`$20`-`$23` = 0, so it boots Idle; `$10x` = 250 steps/mm,
   `$11x` = 500 mm/min, `$12x` = 10 mm/s², `$13x` = 200 mm, `$25` = 500 mm/min), checked on write
   as the firmware checks them (error:4 negative, error:6 step pulse, error:10 soft limits without
-  homing, error:12 step rate above 30 kHz, error:3 unknown).
+  homing, error:3 unknown). Stock 1.1h accepts any step rate (`$110=999999` is taken: its
+  MAX_STEP_RATE_HZ check is compiled out); `max_step_rate_hz` builds the emulator with it, so
+  that a `$10x`/`$11x` pair above that rate answers error:12.
 - `$I` answers `[VER:1.1h.20190830:]` and `[OPT:V,15,128]` (variable spindle, 15 planner blocks,
   128-byte serial buffer; no homing-force-origin option). `$G`, `$#`, `$N`, `$Nx=line` (which
   executes the line, so `$N0=G20` also sets inches now), `$C` check mode (leaving it resets),
@@ -31,8 +37,14 @@ Behaviour emulated (each is the firmware's):
   G4 dwell, G10 L2/L20, G17-G19, G28/G30 and G28.1/G30.1, G40, G43.1/G49, G54-G59, G61,
   G80, G92/G92.1, M0/M1/M2/M30, M3/M4/M5, M8/M9, F, S, T, N. Work offsets are kept and
   reported (`WPos` with `$10=0`, `|WCO:`); G92 and the tool offset clear on reset, the G54-G59,
-  G28 and G30 data persist. Arcs (G2/G3) and probing (G38.x) are not emulated: they answer
-  error:20 here, where the firmware would run them.
+  G28 and G30 data persist. Arcs (G2/G3, radius or offset form, in the G17-G19 plane) are
+  checked as gc_execute_line checks them (error:22 without a feed rate first, then 26, 32, 33,
+  34, 35) and run as mc_arc runs them: chords of at most `$12` deviation, in inverse time at F
+  times the chord count as mm/min (as 1.1h plans them). Probing (G38.2-G38.5) runs with no probe
+  wired, as on the stage rig: G38.2 and G38.3 move to the target and find no contact (ALARM:5
+  for G38.2, none for G38.3), G38.4 and G38.5 fail at once (ALARM:4: the probe is not in
+  contact), each followed by `[PRB:x,y,z:0]` and the line's `ok`; ALARM:4 and 5 lock G-code as
+  any alarm does. A probe move takes no feed override.
 - Motion: each block runs its own rest-to-rest trapezoid (sim.motion) at the `$11x` rates and
   `$12x` accelerations, in real time scaled by `time_scale`; targets are rounded to whole steps
   (half away from zero) and MPos is reported in whole steps. The planner holds 15 blocks and a
@@ -43,7 +55,11 @@ Behaviour emulated (each is the firmware's):
   `|WCO:` on the first report after a reset, then every 10th (every 30th while busy) and right
   after an offset changes; `|Ov:` on the report after a `|WCO:` one, then every 10th (20th busy).
   `$13=1` reports inches with 4 decimals. States: Idle, Run, Jog, Hold:1 (decelerating), Hold:0,
-  Home, Alarm, Check, Sleep.
+  Home, Alarm, Check, Sleep. `Ov:` gives the overrides; a change puts it in the next report.
+- Overrides: a feed override scales a G1 block's feed (capped at the `$11x` rates), a rapid
+  override the G0 rate; jogs, homing and probing take none. Every reset restores 100 %. A
+  change applies to the blocks that start after it (the firmware also replans the running one;
+  only the client on the port can change it, and zcam's driver does so only at rest).
 - Feed hold: `!` decelerates; a report asked for right after it (within `HOLD_LATENCY_S`) still
   shows the state from before the hold, as the firmware's main loop applies the hold after the
   report it had prepared. During a hold no line is answered until `~` or a reset (`$$` gets its error:8 only after
@@ -102,7 +118,14 @@ SERIAL_RX_BYTES = 128
 LINE_MAX_CHARS = 79
 MAX_LINE_NUMBER = 10_000_000
 MAX_TOOL_NUMBER = 255
-MAX_STEP_RATE_HZ = 30_000
+MAX_STEP_RATE_HZ = 30_000  # the MAX_STEP_RATE_HZ build option (compiled out in stock 1.1h)
+OVERRIDE_RANGE_PCT = (10, 200)
+RAPID_OVERRIDES_PCT = {0x95: 100, 0x96: 50, 0x97: 25}
+FEED_OVERRIDE_STEPS = {0x91: 10, 0x92: -10, 0x93: 1, 0x94: -1}
+SPINDLE_OVERRIDE_STEPS = {0x9A: 10, 0x9B: -10, 0x9C: 1, 0x9D: -1}
+ARC_ANGULAR_TRAVEL_EPSILON = 5e-7
+PROBE_MODES = {382: "toward", 383: "toward", 384: "away", 385: "away"}  # G38.2-G38.5
+PROBE_NO_ERROR = (383, 385)
 N_STARTUP_LINES = 2
 EEPROM_LINE_BYTES = 80
 N_COORDINATE_SYSTEMS = 6
@@ -134,7 +157,10 @@ E_AXIS_CONFLICT, E_REPEATED, E_NO_AXIS_WORDS, E_LINE_NUMBER, E_VALUE_MISSING = 2
 E_COORD_SYSTEM, E_G53_MOTION, E_AXIS_WORDS_EXIST, E_UNUSED, E_TLO_AXIS, E_MAX_VALUE = (
     29, 30, 31, 36, 37, 38,
 )  # fmt: skip
+E_NO_AXIS_WORDS_IN_PLANE, E_INVALID_TARGET, E_ARC_RADIUS, E_NO_OFFSETS_IN_PLANE = 32, 33, 34, 35
 A_HARD_LIMIT, A_SOFT_LIMIT, A_ABORT, A_HOMING_RESET, A_PULLOFF, A_NOT_FOUND = 1, 2, 3, 6, 8, 9
+A_PROBE_INITIAL, A_PROBE_CONTACT = 4, 5
+PLANE_AXES = {17: (0, 1, 2), 18: (2, 0, 1), 19: (1, 2, 0)}  # (axis 0, axis 1, linear axis)
 
 Vector = tuple[float, float, float]
 ZERO: Vector = (0.0, 0.0, 0.0)
@@ -158,6 +184,7 @@ class GrblEmulatorSettings:
     boot_s: float = 0.02
     auto_reset: bool = True
     reset_reply_order: Literal["alarm-ok", "ok-alarm"] = "alarm-ok"
+    max_step_rate_hz: float | None = None
 
     def __post_init__(self) -> None:
         if self.stage_axis not in AXES:
@@ -167,6 +194,8 @@ class GrblEmulatorSettings:
             raise InputError(f"overrides: unknown GRBL settings {unknown}")
         if self.boot_s < 0:
             raise InputError(f"boot_s: expected >= 0, got {self.boot_s}")
+        if self.max_step_rate_hz is not None and not self.max_step_rate_hz > 0:
+            raise InputError(f"max_step_rate_hz: expected > 0 or None, got {self.max_step_rate_hz}")
         if self.reset_reply_order not in ("alarm-ok", "ok-alarm"):
             raise InputError(
                 f"reset_reply_order: expected 'alarm-ok' or 'ok-alarm', got {self.reset_reply_order!r}"
@@ -188,6 +217,7 @@ class _Block:
     jog: bool
     queued_s: float
     stalls: bool = False
+    overridden: bool = True  # False for a probe move (jogs take no override either)
 
 
 @dataclass
@@ -243,10 +273,11 @@ class _Modal:
 class _Step:
     """One action of an executing line, in the firmware's order of execution."""
 
-    kind: str  # sync, dwell, move, call, hold, home
+    kind: str  # sync, dwell, move, call, hold, home, probe, probe_end
     dwell_s: float = 0.0
     block: _Block | None = None
     action: Callable[[], None] | None = None
+    code: int = 0  # a probe's motion mode (382-385)
 
 
 @dataclass
@@ -296,6 +327,9 @@ class GrblEmulator(PtyDevice):
         self._shown_until = 0.0
         self._wco_counter = 0
         self._ovr_counter = 0
+        self._overrides_pct = [100, 100, 100]  # feed, rapid, spindle
+        self._probe_position: Vector = ZERO
+        self._probe_succeeded = False
         self._coord_data: list[Vector] = [ZERO] * N_COORDINATE_SYSTEMS
         self._g28: Vector = ZERO
         self._g30: Vector = ZERO
@@ -337,6 +371,18 @@ class GrblEmulator(PtyDevice):
         """The current value of `$number`."""
         with self._lock:
             return self._table[number]
+
+    def overrides_pct(self) -> tuple[int, int, int]:
+        """The feed, rapid and spindle overrides now, in %."""
+        with self._lock:
+            feed, rapid, spindle = self._overrides_pct
+            return feed, rapid, spindle
+
+    def power_cycle(self) -> None:
+        """A brown-out, or a DTR toggle that resets an Arduino, now: the steppers halt where
+        they are, the position is lost, and the banner comes after the boot window."""
+        with self._lock:
+            self._power_up()
 
     @property
     def home_switch_mm(self) -> float:
@@ -504,7 +550,7 @@ class GrblEmulator(PtyDevice):
         speed_mm_min = 0.0
         if self._segment is not None:
             speed_mm_min = abs(self._segment.path.velocity_mm_s(now)) * 60.0
-        spindle = self._gc.speed if self._gc.spindle != 5 else 0.0
+        spindle = self._gc.speed * self._overrides_pct[2] / 100 if self._gc.spindle != 5 else 0.0
         fields.append(f"FS:{self._format_rate(speed_mm_min)},{round(spindle)}")
         if self._switch_pressed(now):
             fields.append(f"Pn:{AXES[self._axis]}")
@@ -520,7 +566,7 @@ class GrblEmulator(PtyDevice):
             self._ovr_counter -= 1
         else:
             self._ovr_counter = OVR_REFRESH[busy] - 1
-            fields.append("Ov:100,100,100")
+            fields.append("Ov:" + ",".join(str(pct) for pct in self._overrides_pct))
             accessories = "S" if self._gc.spindle == 3 else "C" if self._gc.spindle == 4 else ""
             accessories += "F" if self._gc.flood else ""
             if accessories:
@@ -607,10 +653,16 @@ class GrblEmulator(PtyDevice):
             return
         ux, uy, uz = (d / length for d in delta)
         unit = (ux, uy, uz)
-        speed = block.rate_mm_min / 60.0 if block.rate_mm_min else math.inf
+        rapid_mm_s = math.inf
         for axis, u in enumerate(unit):
             if u != 0.0:
-                speed = min(speed, self._max_rate_mm_s(axis) / abs(u))
+                rapid_mm_s = min(rapid_mm_s, self._max_rate_mm_s(axis) / abs(u))
+        feed_pct, rapid_pct, _ = self._overrides_pct
+        if not block.rate_mm_min:  # a rapid (G0, G28, G30): the rapid override
+            speed = rapid_mm_s * rapid_pct / 100
+        else:  # plan_compute_profile_nominal_speed: feed override, capped at the rapid rate
+            scale = feed_pct / 100 if block.overridden and not block.jog else 1.0
+            speed = min(block.rate_mm_min / 60.0 * scale, rapid_mm_s)
         path = Trapezoid(0.0, length, speed, self._path_accel(unit), start_s)
         self._start_segment(path, unit, "block", block)
 
@@ -755,6 +807,26 @@ class GrblEmulator(PtyDevice):
             self._soft_reset(now)
         elif byte == 0x85 and self._state == "Jog":
             self._begin_stop(now, "jog_cancel")
+        elif 0x90 <= byte <= 0x9D:
+            self._override(byte)
+
+    def _override(self, byte: int) -> None:
+        """A feed, rapid or spindle override command; a change shows in the next report."""
+        feed, rapid, spindle = self._overrides_pct
+        low, high = OVERRIDE_RANGE_PCT
+        if byte == 0x90:
+            feed = 100
+        elif byte in FEED_OVERRIDE_STEPS:
+            feed = min(max(feed + FEED_OVERRIDE_STEPS[byte], low), high)
+        elif byte in RAPID_OVERRIDES_PCT:
+            rapid = RAPID_OVERRIDES_PCT[byte]
+        elif byte == 0x99:
+            spindle = 100
+        elif byte in SPINDLE_OVERRIDE_STEPS:
+            spindle = min(max(spindle + SPINDLE_OVERRIDE_STEPS[byte], low), high)
+        if [feed, rapid, spindle] != self._overrides_pct:
+            self._overrides_pct = [feed, rapid, spindle]
+            self._ovr_counter = 0
 
     def _feed_hold(self, now: float) -> None:
         before = self._state_word()
@@ -815,6 +887,7 @@ class GrblEmulator(PtyDevice):
         self._gc = _Modal(position=self._pos)
         self._wco_counter = 0
         self._ovr_counter = 0
+        self._overrides_pct = [100, 100, 100]
         self._shown_state = None
 
     def _clear_motion_and_input(self) -> None:
@@ -869,6 +942,8 @@ class GrblEmulator(PtyDevice):
         if self._fault.resets_at(self._commands):
             self._power_up()
             return
+        if self._fault.resets_before(self._commands):
+            self._power_up()  # the line then waits for the boot to end
         self._lines.append((self._commands, "\x00" if overflow else text))
 
     def _pump(self, now: float) -> None:
@@ -905,7 +980,8 @@ class GrblEmulator(PtyDevice):
             return False
         while exe.steps:
             step = exe.steps[0]
-            if step.kind in ("sync", "dwell", "home") and self._motion_pending():
+            waits = ("sync", "dwell", "home", "probe", "probe_end")
+            if step.kind in waits and self._motion_pending():
                 return False
             if step.kind == "home" and self._state == "Home":
                 return False
@@ -920,6 +996,14 @@ class GrblEmulator(PtyDevice):
                     return False
                 if not self._plan_move(step.block, now):
                     return False
+            if step.kind == "probe" and PROBE_MODES[step.code] == "away":
+                exe.steps.clear()
+                self._probe_failed_at_start(step)
+                break
+            if step.kind == "probe":
+                assert step.block is not None
+                if not self._plan_move(step.block, now):
+                    return False
             exe.steps.popleft()
             if step.kind == "call" and step.action is not None:
                 step.action()
@@ -928,6 +1012,8 @@ class GrblEmulator(PtyDevice):
                 self._shown_state = None
             elif step.kind == "home":
                 self._run_startup_lines()
+            elif step.kind == "probe_end":
+                self._probe_ended(step.code)
             if self._exec is not exe:
                 return self._exec is None
         self._exec = None
@@ -1108,10 +1194,11 @@ class GrblEmulator(PtyDevice):
             if number not in self._table:
                 return E_STATEMENT
             axis = number % 10
-            if number // 10 == 10 and value * self._table[110 + axis] > MAX_STEP_RATE_HZ * 60:
-                return E_STEP_RATE
-            if number // 10 == 11 and value * self._table[100 + axis] > MAX_STEP_RATE_HZ * 60:
-                return E_STEP_RATE
+            limit_hz = self.config.max_step_rate_hz
+            if limit_hz is not None and number // 10 in (10, 11):
+                other = self._table[(110 if number // 10 == 10 else 100) + axis]
+                if value * other > limit_hz * 60:
+                    return E_STEP_RATE
             self._table[number] = value
             return OK
         if number not in self._table:
@@ -1131,8 +1218,9 @@ class GrblEmulator(PtyDevice):
 
     def _parser_state(self) -> str:
         gc = self._gc
+        motion = f"38.{gc.motion - 380}" if gc.motion in PROBE_MODES else str(gc.motion)
         words = [
-            f"G{gc.motion}",
+            f"G{motion}",
             f"G{54 + gc.coord}",
             f"G{gc.plane}",
             "G20" if gc.inches else "G21",
@@ -1151,8 +1239,11 @@ class GrblEmulator(PtyDevice):
         lines += [f"[G28:{self._format_axes(self._g28)}]", f"[G30:{self._format_axes(self._g30)}]"]
         lines.append(f"[G92:{self._format_axes(self._gc.g92)}]")
         tlo = self._format_axes((0.0, 0.0, self._gc.tlo_mm)).split(",")[2]
-        lines += [f"[TLO:{tlo}]", f"[PRB:{self._format_axes(ZERO)}:0]"]
+        lines += [f"[TLO:{tlo}]", self._probe_report()]
         return lines
+
+    def _probe_report(self) -> str:
+        return f"[PRB:{self._format_axes(self._probe_position)}:{int(self._probe_succeeded)}]"
 
     def _home(self, command: int) -> int | None:
         if not self._homing_enabled:
@@ -1248,9 +1339,11 @@ class GrblEmulator(PtyDevice):
         if whole in (0, 1, 2, 3, 38):
             if axis_command:
                 raise _GcodeError(E_AXIS_CONFLICT)
-            if whole not in (0, 1):
-                raise _GcodeError(E_UNSUPPORTED)  # arcs and probing are not emulated
             block.motion = whole
+            if whole == 38:
+                if mantissa not in (20, 30, 40, 50):
+                    raise _GcodeError(E_UNSUPPORTED)
+                block.motion, mantissa = 380 + mantissa // 10, 0
             return "G1", "motion", non_modal, mantissa, tlo_dynamic
         if whole == 80:
             block.motion = 80
@@ -1359,16 +1452,22 @@ class GrblEmulator(PtyDevice):
                     intermediate = None
             elif non_modal == 53 and block.motion not in (0, 1):
                 raise _GcodeError(E_G53_MOTION)
+        arc: tuple[Vector, float] | None = None
         if block.motion == 80:
             if target:
                 raise _GcodeError(E_AXIS_WORDS_EXIST)
         elif axis_command == "motion":
-            if block.motion == 0:
-                axis_command = axis_command if target else ""
-            else:
-                if feed == 0.0:
-                    raise _GcodeError(E_FEED)
-                axis_command = axis_command if target else ""
+            if block.motion != 0 and feed == 0.0:
+                raise _GcodeError(E_FEED)
+            if block.motion in (2, 3):
+                arc = self._check_arc(block, values, axes, machine, scale, used)
+            elif block.motion in PROBE_MODES:
+                if not axes:
+                    raise _GcodeError(E_NO_AXIS_WORDS)
+                if machine == gc.position:
+                    raise _GcodeError(E_INVALID_TARGET)
+            elif not target:
+                axis_command = ""
         if axis_command:
             used |= set(AXES)
         if set(values) - used:
@@ -1389,7 +1488,85 @@ class GrblEmulator(PtyDevice):
             intermediate,
             tlo_mm,
             steps,
+            arc,
         )
+
+    def _check_arc(
+        self,
+        block: _Modal,
+        values: dict[str, float],
+        axes: dict[int, float],
+        target: Vector,
+        scale: float,
+        used: set[str],
+    ) -> tuple[Vector, float]:
+        """gc_execute_line's G2/G3 checks; the centre offset from the current position (mm)
+        and the radius, for mc_arc. Marks R or I, J, K used."""
+        position = self._gc.position
+        axis_0, axis_1, _ = PLANE_AXES[block.plane]
+        if not axes:
+            raise _GcodeError(E_NO_AXIS_WORDS)
+        if axis_0 not in axes and axis_1 not in axes:
+            raise _GcodeError(E_NO_AXIS_WORDS_IN_PLANE)
+        x, y = target[axis_0] - position[axis_0], target[axis_1] - position[axis_1]
+        offset = [0.0, 0.0, 0.0]
+        if "R" in values:
+            used.add("R")
+            if target == position:
+                raise _GcodeError(E_INVALID_TARGET)
+            radius = values["R"] * scale
+            h_x2_div_d = 4.0 * radius * radius - x * x - y * y
+            if h_x2_div_d < 0:
+                raise _GcodeError(E_ARC_RADIUS)
+            h_x2_div_d = -math.sqrt(h_x2_div_d) / math.hypot(x, y)
+            if block.motion == 3:
+                h_x2_div_d = -h_x2_div_d
+            if radius < 0:
+                h_x2_div_d, radius = -h_x2_div_d, -radius
+            offset[axis_0] = 0.5 * (x - y * h_x2_div_d)
+            offset[axis_1] = 0.5 * (y + x * h_x2_div_d)
+        else:
+            letters = "IJK"
+            if letters[axis_0] not in values and letters[axis_1] not in values:
+                raise _GcodeError(E_NO_OFFSETS_IN_PLANE)
+            used.update(letters)
+            offset = [values.get(letter, 0.0) * scale for letter in letters]
+            target_r = math.hypot(x - offset[axis_0], y - offset[axis_1])
+            radius = math.hypot(offset[axis_0], offset[axis_1])
+            delta_r = abs(target_r - radius)
+            if delta_r > 0.005 and (delta_r > 0.5 or delta_r > 0.001 * radius):
+                raise _GcodeError(E_INVALID_TARGET)
+        return (offset[0], offset[1], offset[2]), radius
+
+    def _arc_points(
+        self, plane: int, clockwise: bool, target: Vector, offset: Vector, radius: float
+    ) -> tuple[list[Vector], int]:
+        """mc_arc: the chord end points from the current position to `target`, each on the
+        arc, as many as keep the chords within `$12` of it (the last one is the target), and
+        mc_arc's segment count (0 when the arc is a single line)."""
+        start = self._gc.position
+        axis_0, axis_1, linear = PLANE_AXES[plane]
+        centre = (start[axis_0] + offset[axis_0], start[axis_1] + offset[axis_1])
+        r0, r1 = -offset[axis_0], -offset[axis_1]
+        t0, t1 = target[axis_0] - centre[0], target[axis_1] - centre[1]
+        travel = math.atan2(r0 * t1 - r1 * t0, r0 * t0 + r1 * t1)
+        if clockwise and travel >= -ARC_ANGULAR_TRAVEL_EPSILON:
+            travel -= 2 * math.pi
+        elif not clockwise and travel <= ARC_ANGULAR_TRAVEL_EPSILON:
+            travel += 2 * math.pi
+        tolerance = self._table[12]
+        chord = math.sqrt(tolerance * (2 * radius - tolerance)) if 2 * radius > tolerance else 0.0
+        segments = math.floor(abs(0.5 * travel * radius) / chord) if chord > 0 else 0
+        points: list[Vector] = []
+        angle0 = math.atan2(r1, r0)
+        for i in range(1, segments):
+            point = list(start)
+            angle = angle0 + travel * i / segments
+            point[axis_0] = centre[0] + radius * math.cos(angle)
+            point[axis_1] = centre[1] + radius * math.sin(angle)
+            point[linear] = start[linear] + (target[linear] - start[linear]) * i / segments
+            points.append((point[0], point[1], point[2]))
+        return [*points, target], segments
 
     def _block_target(
         self, block: _Modal, target: dict[int, float], coord_system: Vector, absolute_override: bool
@@ -1452,6 +1629,7 @@ class GrblEmulator(PtyDevice):
         intermediate: Vector | None,
         tlo_mm: float,
         offsets: list[_Step],
+        arc: tuple[Vector, float] | None,
     ) -> list[_Step]:
         """Step 4 of the parser: the new state, and the actions in the firmware's order."""
         gc = self._gc
@@ -1482,7 +1660,13 @@ class GrblEmulator(PtyDevice):
             actions.append(_Step("call", action=lambda: setattr(self, slot, position)))
         elif non_modal == 92.1:
             actions.append(_Step("call", action=lambda: self._set_g92(ZERO)))
-        if axis_command == "motion":
+        if axis_command == "motion" and arc is not None:
+            actions += self._arc_steps(block, feed, machine, arc)
+            new.position = machine
+        elif axis_command == "motion" and block.motion in PROBE_MODES:
+            actions += self._probe_steps(block.motion, feed, machine, check)
+            new.position = machine
+        elif axis_command == "motion":
             rate = None
             if block.motion == 1:
                 rate = math.dist(machine, gc.position) * feed if block.inverse_time else feed
@@ -1496,6 +1680,62 @@ class GrblEmulator(PtyDevice):
                 actions.append(_Step("call", action=self._program_end))
         self._gc = new
         return actions
+
+    def _arc_steps(
+        self, block: _Modal, feed: float, target: Vector, arc: tuple[Vector, float]
+    ) -> list[_Step]:
+        """The arc's chords as planner moves; in inverse time mc_arc plans every chord at F
+        times their count as a feed in mm/min (one chord keeps its inverse time)."""
+        offset, radius = arc
+        points, segments = self._arc_points(block.plane, block.motion == 2, target, offset, radius)
+        start = self._gc.position
+        steps = []
+        for point in points:
+            if not block.inverse_time:
+                rate = feed
+            elif segments:
+                rate = feed * segments
+            else:
+                rate = math.dist(point, start) * feed
+            steps.append(_Step("move", block=_Block(self._on_steps(point), rate, False, 0.0)))
+        return steps
+
+    def _probe_steps(self, mode: int, feed: float, target: Vector, check: bool) -> list[_Step]:
+        """mc_probe_cycle: nothing in check mode; else wait for the planner, check the probe's
+        initial state, move (no feed override) and report."""
+        if check:
+            return []
+        start = self._gc.position
+        move = _Block(self._on_steps(target), feed, False, 0.0, overridden=False)
+
+        def keep_position() -> None:
+            self._gc.position = start
+
+        return [
+            _Step("sync"),
+            _Step("probe", block=move, code=mode, action=keep_position),
+            _Step("probe_end", code=mode),
+        ]
+
+    def _probe_failed_at_start(self, step: _Step) -> None:
+        """No probe is wired, so a probe away from contact is not in contact: ALARM:4, no
+        motion, the parser keeps its position."""
+        if step.action is not None:
+            step.action()
+        self._probe_alarm(A_PROBE_INITIAL)
+
+    def _probe_ended(self, mode: int) -> None:
+        """The probe move ended without contact: ALARM:5 unless G38.3/G38.5, then the report."""
+        self._probe_succeeded = False
+        if mode in PROBE_NO_ERROR:
+            self._probe_position = self._pos
+        else:
+            self._probe_alarm(A_PROBE_CONTACT)
+        self._push(self._probe_report())
+
+    def _probe_alarm(self, code: int) -> None:
+        self._state = "Alarm"
+        self._push(f"ALARM:{code}")
 
     def _set_g92(self, offset: Vector) -> None:
         self._gc.g92 = offset

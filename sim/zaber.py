@@ -28,8 +28,10 @@ axis comes to rest (a move's end, a stop, a stall, a limit). Both carry a checks
 `comm.checksum` is 1.
 
 Commands: `home`; `move abs|rel <microsteps>` (rejected with BADDATA outside
-[limit.min, limit.max]); `move vel <speed>` (runs to the travel end in the direction of the
-sign); `stop` (decelerates), `estop` (stops at once); `get <setting>`, `set <setting> <value>`;
+[limit.min, limit.max]); `move min [speed]` and `move max [speed]` (to limit.min and limit.max,
+at maxspeed or the speed given, up to maxspeed, with or without a reference; the firmware's
+optional acceleration after the speed is refused here with BADDATA); `move vel <speed>` (runs to the
+travel end in the direction of the sign); `stop` (decelerates), `estop` (stops at once); `get <setting>`, `set <setting> <value>`;
 `warnings` and `warnings clear` (which keeps WR); `help`. Settings of the axis: pos, maxspeed,
 accel, limit.min, limit.max (writable), resolution and peripheralid (read-only). Settings of the
 device, rejected with DEVICEONLY when an axis is named: comm.alert and comm.checksum (0 or 1,
@@ -41,7 +43,9 @@ Units on the wire: positions in microsteps of `microstep_mm`; speed data = micro
 1.6384; acceleration data = microsteps/s² · 1.6384 / 10000. The device powers up without a
 reference (WR, reading 0 wherever the carriage is); `home` seeks the home sensor, pulls off to
 stage zero, reads 0 and clears WR. The carriage reaching a physical end (below −0.1 mm or above
-`travel_mm` + 0.1 mm) stops the axis with WL. Timing and mechanics truth as in sim.motion.
+`travel_mm` + 0.1 mm) stops the axis with WL. `power_cycle()` (a power dip) halts the axis and
+loses the reference (WR, reading 0 where the carriage is) at any moment, as the `reset_at`
+fault does on a command. Timing and mechanics truth as in sim.motion.
 """
 
 from __future__ import annotations
@@ -66,6 +70,7 @@ RESOLUTION = 64
 COMMAND_SUMMARY = (
     "home",
     "move abs|rel|vel <data>",
+    "move min|max",
     "stop",
     "estop",
     "get <setting>",
@@ -207,6 +212,18 @@ class ZaberEmulator(PtyDevice):
             self._advance(self.now_s())
             return set(self._warnings)
 
+    def moving(self) -> bool:
+        """Whether the axis is in motion now."""
+        with self._lock:
+            self._advance(self.now_s())
+            return self._motion is not None
+
+    def power_cycle(self) -> None:
+        """A power dip now: the axis halts and loses its reference (WR, reading 0)."""
+        with self._lock:
+            self._advance(self.now_s())
+            self._power_cycle()
+
     # -- PtyDevice hooks ------------------------------------------------------------------
 
     def _busy(self) -> bool:
@@ -333,6 +350,8 @@ class ZaberEmulator(PtyDevice):
         if self._fault.resets_at(command_number):
             self._power_cycle()
             return
+        if self._fault.resets_before(command_number):
+            self._power_cycle()
         command = parse_command(text)
         if command is None or command.address not in (0, self.config.address):
             return
@@ -425,11 +444,19 @@ class ZaberEmulator(PtyDevice):
         self._start_moving(now, plan, stalls=False)
 
     def _move(self, args: list[str], now: float) -> None:
+        low, high = self._settings["limit.min"], self._settings["limit.max"]
+        maxspeed = self._settings["maxspeed"]
+        if args[0] in ("min", "max"):
+            speed = _integer(args[1]) if len(args) == 2 else maxspeed
+            if len(args) > 2 or not 0 < speed <= maxspeed:
+                raise _Reject("BADDATA")
+            target = low if args[0] == "min" else high
+            stalls = self._fault.next_move_stalls()
+            self._start_moving(now, [("move", self._mm(target), self._speed_mm_s(speed))], stalls)
+            return
         if len(args) != 2 or args[0] not in ("abs", "rel", "vel"):
             raise _Reject("BADCOMMAND")
         value = _integer(args[1])
-        low, high = self._settings["limit.min"], self._settings["limit.max"]
-        maxspeed = self._settings["maxspeed"]
         here = self._steps(self._mech.controller_mm(now))
         if args[0] == "vel":
             if abs(value) > maxspeed:

@@ -41,12 +41,13 @@ from zcam.rig.errors import (
     StageDisconnected,
     StageError,
     StageLimit,
+    StageNotHomed,
     StageRejected,
     StageTimeout,
 )
 from zcam.rig.plan import checked_plan
 from zcam.sim.faults import Faults
-from zcam.sim.grbl import GrblEmulator
+from zcam.sim.grbl import GrblEmulator, GrblEmulatorSettings
 
 TIME_SCALE = 0.05
 SETTINGS = GrblStage(
@@ -63,7 +64,7 @@ GRBL's MPos after homing toward positive is −$27 = −1.0."""
 
 def command_lines(emulator: GrblEmulator) -> list[str]:
     """Received lines in the emulator's numbering (real-time bytes left out)."""
-    text = bytes(b for b in emulator.received if b not in b"?!~\x18\x85").decode("ascii")
+    text = bytes(b for b in emulator.received if b < 0x80 and b not in b"?!~\x18").decode("ascii")
     return text.split("\n")[:-1]
 
 
@@ -110,10 +111,10 @@ def _wait_for(condition: Callable[[], bool], timeout_s: float = 5.0) -> None:
         time.sleep(0.005)
 
 
-def _clean_numbering(steps: tuple[str, ...]) -> list[str]:
+def _clean_numbering(steps: tuple[str, ...], settings: GrblStage = SETTINGS) -> list[str]:
     """The command lines a fault-free connect (and home, and moves) sends, to aim faults."""
-    with _emulator() as emulator:
-        driver = GrblStageDriver(SETTINGS, port=emulator.port)
+    with _emulator(settings) as emulator:
+        driver = GrblStageDriver(settings, port=emulator.port)
         driver.connect()
         if "home" in steps:
             driver.home()
@@ -169,6 +170,7 @@ def test_inch_mode_left_by_an_earlier_session_does_not_scale_a_move() -> None:
         before.close()
         with GrblStageDriver(SETTINGS, port=emulator.port) as stage:
             assert "G20" in stage.modal
+            stage.home()  # the earlier session's homing is not this connection's
             assert stage.move_to(5.0) == pytest.approx(5.0, abs=1e-3)
             assert emulator.position_mm() == pytest.approx(5.0 - OFFSET_MM)
 
@@ -222,6 +224,7 @@ def test_a_feed_hold_left_by_an_earlier_session(way_out: str) -> None:
                 assert emulator.state() == "Idle"
                 assert emulator.position_mm() == held_mm  # flushed, position kept
                 assert b"ALARM" not in emulator.sent
+            stage.home()  # homed by the earlier session, not seen by this connection
             assert stage.move_to(12.5) == pytest.approx(12.5, abs=2e-3)
 
 
@@ -512,15 +515,22 @@ def test_stall_alarm_locks_moves_until_homing_recovers() -> None:
         stage.close()
 
 
+NO_HOMING = GrblStage(
+    soft_limits_mm=(0.0, 15.0),
+    timeout_margin_s=0.2,
+    reply_timeout_s=0.25,
+    connect_timeout_s=1.0,
+    homing="none",
+)
+
+
 def test_error_codes_are_translated() -> None:
-    no_homing = SETTINGS.model_copy(update={"controller_settings": {"$22": 0.0, "$20": 0.0}})
     with (
-        _emulator(no_homing) as emulator,
-        GrblStageDriver(no_homing, port=emulator.port) as stage,
+        _emulator(NO_HOMING) as emulator,
+        GrblStageDriver(NO_HOMING, port=emulator.port) as stage,
     ):
-        assert not stage.needs_homing
         with pytest.raises(StageRejected, match="error:5: homing cycle is not enabled"):
-            stage.home()
+            stage._command("$H", 1.0)  # past the driver's own refusal: the firmware's answer
 
 
 def test_settings_that_differ_from_the_profile_are_refused_on_connect() -> None:
@@ -615,3 +625,163 @@ def test_codes_translate_to_grbl_messages() -> None:
     assert "feed rate" in error_message(22)
     assert "hard limit" in alarm_message(1)
     assert error_message(999) == "unknown error code"
+
+
+# --- trusting a position: homing since the last reset (issue 22) ----------------------------
+
+
+def test_a_profile_that_homes_is_refused_against_a_controller_with_homing_disabled() -> None:
+    """A stock controller ($22=0) cannot run `$H` and after every reset reads 0 wherever the
+    carriage is: a profile with a homing cycle is refused on connect, naming $22."""
+    with GrblEmulator(GrblEmulatorSettings(time_scale=TIME_SCALE)) as emulator:
+        stock = SETTINGS.model_copy(update={"steps_per_mm": 250.0, "position_tolerance_mm": 0.004})
+        with pytest.raises(StageRejected, match=r'stage\.homing = "cycle".*\$22=0') as caught:
+            GrblStageDriver(stock, port=emulator.port).connect()
+        assert caught.value.reply == "$22=0"
+        assert b"G1" not in emulator.received and b"$H" not in emulator.received
+    with _emulator() as emulator:  # homing enabled, the profile says none
+        with pytest.raises(StageRejected, match=r'stage\.homing = "none".*\$22=1'):
+            GrblStageDriver(NO_HOMING, port=emulator.port).connect()
+
+
+def test_without_homing_readings_count_from_the_carriage_at_the_last_reset() -> None:
+    with _emulator(NO_HOMING) as emulator:
+        with GrblStageDriver(NO_HOMING, port=emulator.port) as stage:
+            assert not stage.needs_homing and stage.reference == "power-up"
+            assert stage.position() == 0.0  # MPos 0 where the carriage powered up
+            with pytest.raises(StageRejected, match='homing = "none": this stage has no homing'):
+                stage.home()
+            assert b"$H" not in emulator.received
+            assert stage.move_to(3.0) == pytest.approx(3.0, abs=2e-3)
+            assert emulator.position_mm() == pytest.approx(3.0)  # reading = MPos
+            assert emulator.carriage_mm() == pytest.approx(3.0)  # from where it powered up
+
+
+def test_a_homing_done_before_this_connection_is_not_trusted() -> None:
+    """A board that does not reset keeps its MPos between programs, but nothing tells this
+    connection that no reset (a power dip while no one listened) came in between."""
+    with _emulator(auto_reset=False) as emulator:
+        before = Session(emulator)
+        assert before.command("$H").endswith(b"ok\r\n")
+        before.close()
+        with GrblStageDriver(SETTINGS, port=emulator.port) as stage:
+            assert stage.found_state == "Idle"
+            assert stage.needs_homing and stage.reference == "none"
+            sent = emulator.received
+            with pytest.raises(StageNotHomed, match="no homing cycle since the controller's last"):
+                stage.move_to(5.0)
+            assert emulator.received == sent  # nothing sent
+            stage.home()
+            assert stage.reference == "homed" and not stage.needs_homing
+            assert stage.move_to(5.0) == pytest.approx(5.0, abs=2e-3)
+
+
+def test_a_reset_between_commands_is_noticed_before_the_next_line_is_sent() -> None:
+    """A brown-out while the driver waits for nothing: its banner waits in the input, and the
+    next move must not send a line to a controller whose MPos restarted at 0."""
+    with _emulator(NO_HOMING) as emulator:
+        stage = GrblStageDriver(NO_HOMING, port=emulator.port)
+        stage.connect()
+        stage.move_to(4.0)
+        emulator.power_cycle()
+        _wait_for(lambda: emulator.sent.endswith(b"Grbl 1.1h ['$' for help]\r\n"))
+        sent = emulator.received
+        with pytest.raises(StageDisconnected, match="reset mid-session"):
+            stage.move_to(6.0)
+        assert emulator.received == sent  # not a byte to the reset controller
+        assert stage.needs_homing and stage.reference == "none"
+        assert emulator.carriage_mm() == pytest.approx(4.0)
+        stage.close()
+
+
+def test_a_reset_the_controller_took_a_motion_line_after_is_stopped_at_once() -> None:
+    """The controller browns out just before the move's line arrives, boots with $22=0 (no
+    lock) and runs the line from its new zero: the banner ahead of the line's `ok` tells the
+    driver, which resets the controller at once, so the carriage stops short."""
+    lines = _clean_numbering(("moves",), NO_HOMING)
+    second_move = [i for i, line in enumerate(lines) if line.startswith("G21 G90")][1] + 1
+    slow = NO_HOMING.model_copy(update={"max_speed_mm_s": 1.0})
+    with _emulator(slow, Faults(reset_before=second_move), time_scale=0.2) as emulator:
+        stage = GrblStageDriver(slow, port=emulator.port)
+        stage.connect()
+        stage.move_to(5.0)
+        with pytest.raises(StageDisconnected, match="reset again at once") as caught:
+            stage.move_to(6.0)  # the controller takes it as 6 mm beyond the carriage at 5.0
+        assert "Grbl 1.1h" in caught.value.reply
+        assert b"ALARM:3" in emulator.sent  # reset while moving: stopped
+        carriage_mm = emulator.carriage_mm()
+        assert 5.0 <= carriage_mm < 11.0
+        assert emulator.state() == "Alarm"
+        stage.close()
+        assert emulator.carriage_mm() == carriage_mm  # at rest
+
+
+def test_notice_unasked_marks_a_reset_between_requests() -> None:
+    with _emulator() as emulator:
+        stage = _homed(emulator)
+        assert stage.notice_unasked() is False
+        emulator.power_cycle()
+        _wait_for(lambda: emulator.sent.endswith(b"to unlock]\r\n"))
+        assert stage.notice_unasked() is True
+        assert stage.needs_homing and stage.reference == "none"
+        stage.home()
+        assert stage.move_to(5.0) == pytest.approx(5.0, abs=2e-3)
+        stage.close()
+
+
+# --- overrides, timeouts, WPos reports (issue 22) ------------------------------------------
+
+
+def test_a_feed_override_left_at_10_percent_is_set_back_before_the_move() -> None:
+    """Another program left `Ov:10`: at 10 % the move would take ten times its timeout."""
+    with _emulator(auto_reset=False, time_scale=0.2) as emulator:
+        before = Session(emulator)
+        before.command("$H")
+        before.port.write(b"\x92" * 9 + b"\x96")  # feed 10 %, rapid 50 %
+        before.command("G4 P0")
+        assert emulator.overrides_pct() == (10, 50, 100)
+        before.close()
+        with GrblStageDriver(SETTINGS, port=emulator.port) as stage:
+            stage.home()
+            assert stage.move_to(3.0) == pytest.approx(3.0, abs=2e-3)
+            assert emulator.overrides_pct() == (100, 100, 100)
+            assert b"\x90\x95" in emulator.received
+
+
+def test_a_move_that_times_out_while_moving_is_stopped_and_says_so() -> None:
+    """A machine four times slower than the profile's motion (time scale 4): the driver's
+    deadline passes mid-move; it holds the stage and waits for rest instead of leaving it
+    running, and says so."""
+    brisk = SETTINGS.model_copy(update={"timeout_margin_s": 1.0, "max_speed_mm_s": 5.0})
+    with _emulator(brisk, time_scale=4.0) as emulator:
+        stage = GrblStageDriver(brisk, port=emulator.port)
+        stage.connect()
+        stage.unlock()  # at MPos 0, reading 17: unverified, enough for this test
+        with pytest.raises(StageTimeout, match=r"still moving \(Run\): stopped it") as caught:
+            stage.move_to(7.0)  # 10 mm: 2.1 s of motion, 8.4 s of wall time
+        assert "no 'ok'" in caught.value.detail
+        assert emulator.state() == "Idle"
+        stopped_mm = emulator.position_mm()
+        assert -10.0 < stopped_mm < 0.0  # short of the target
+        assert stage.position() == pytest.approx(stopped_mm + OFFSET_MM, abs=1e-3)
+        assert emulator.position_mm() == stopped_mm  # a round trip later: at rest
+        assert b"ALARM" not in emulator.sent  # held to rest, then reset: no ALARM:3
+        stage.close()
+
+
+def test_work_position_reports_wait_for_the_work_offset() -> None:
+    """`$10=0`: reports carry WPos, and WCO only now and then; MPos is WPos + WCO."""
+    wpos = SETTINGS.model_copy(update={"controller_settings": {"$24": 300.0, "$10": 0.0}})
+    with _emulator(wpos, auto_reset=False) as emulator:
+        before = Session(emulator)
+        before.command("$H")
+        before.command("G92 Z7")  # a work offset left by another program
+        for _ in range(3):  # reports that used up this cycle's WCO
+            before.port.write(b"?")
+            assert b"WPos" in before.port.readline()
+        before.close()
+        with GrblStageDriver(wpos, port=emulator.port) as stage:
+            stage.home()
+            assert stage.position() == pytest.approx(16.0, abs=1e-3)
+            assert stage.move_to(5.0) == pytest.approx(5.0, abs=2e-3)
+            assert emulator.position_mm() == pytest.approx(5.0 - OFFSET_MM)

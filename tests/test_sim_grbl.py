@@ -7,6 +7,7 @@ finish early) and a generous upper one.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import time
@@ -14,6 +15,7 @@ import time
 import pytest
 import serial
 
+from zcam.sim.emulators import make_emulator
 from zcam.sim.faults import Faults
 from zcam.sim.grbl import GrblEmulator, GrblEmulatorSettings
 from zcam.sim.motion import move_duration_s
@@ -152,8 +154,19 @@ def test_help_parser_state_and_settings_checks(grbl):
     assert grbl.command("$0=2") == [b"error:6\r\n"]
     assert grbl.command("$999=1") == [b"error:3\r\n"]
     assert grbl.command("$20=1") == [b"error:10\r\n"]  # soft limits need homing
-    assert grbl.command("$102=8000") == [b"error:12\r\n"]  # 8000 x 1200 mm/min > 30 kHz
     assert grbl.command("$H") == [b"error:5\r\n"]
+
+
+def test_stock_firmware_takes_any_step_rate_and_the_build_option_checks_it(grbl):
+    """Stock 1.1h compiles MAX_STEP_RATE_HZ out (config.h): $110=999999 is taken."""
+    assert grbl.command("$110=999999") == [b"ok\r\n"]
+    assert grbl.command("$102=8000") == [b"ok\r\n"]
+    with _emulator(max_step_rate_hz=30_000) as emulator:
+        link = Link(emulator)
+        assert link.command("$112=1200") == [b"ok\r\n"]
+        assert link.command("$102=8000") == [b"error:12\r\n"]  # 8000 x 1200 mm/min > 30 kHz
+        assert link.command("$112=999999") == [b"error:12\r\n"]
+        link.close()
 
 
 # --- port and power ------------------------------------------------------------------------
@@ -472,7 +485,9 @@ def test_hard_limit_raises_alarm_1_when_the_carriage_reaches_a_switch():
 def test_error_codes_follow_the_firmwares_checks(grbl):
     assert grbl.command("G0 Z") == [b"error:2\r\n"]
     assert grbl.command("G0 Z1.2.3") == [b"error:1\r\n"]
-    assert grbl.command("G2 Z1") == [b"error:20\r\n"]  # arcs: not emulated
+    assert grbl.command("G2 Z1") == [b"error:22\r\n"]  # arcs need a feed rate first
+    assert grbl.command("G38.2 Z-1") == [b"error:22\r\n"]  # so does probing
+    assert grbl.command("G38.1 Z-1") == [b"error:20\r\n"]
     assert grbl.command("G0 G1 Z1") == [b"error:24\r\n"]  # axis-command conflict first
     assert grbl.command("G17 G18") == [b"error:21\r\n"]
     assert grbl.command("G1 Z-1") == [b"error:22\r\n"]
@@ -645,3 +660,130 @@ def test_fault_disconnect_cuts_the_board_mid_move_and_replug_powers_it_up():
         assert link.command("G4 P0") == [b"ok\r\n"]
         assert emulator.carriage_mm() == pytest.approx(stopped_mm - 1.0)
         link.port.close()
+
+
+# --- arcs and probing, as gc_execute_line and mc_arc / mc_probe_cycle do them ----------------
+
+
+def test_arc_errors_come_in_the_firmwares_order(grbl):
+    assert grbl.command("G2 X10 I5") == [b"error:22\r\n"]  # no feed rate: the first check
+    assert grbl.command("G2 F600") == [b"error:26\r\n"]  # an explicit arc needs axis words
+    assert grbl.command("G1 F600") == [b"ok\r\n"]  # sets the feed rate
+    assert grbl.command("G2 Z1") == [b"error:32\r\n"]  # no axis word in the G17 plane
+    assert grbl.command("G2 X10") == [b"error:35\r\n"]  # no offsets in the plane, no R
+    assert grbl.command("G2 X1 Y1 R0.1") == [b"error:34\r\n"]  # radius below half the chord
+    assert grbl.command("G2 X0 Y0 R1") == [b"error:33\r\n"]  # radius form: target is the start
+    assert grbl.command("G2 X10 I3") == [b"error:33\r\n"]  # end 7 mm from the centre, start 3
+    assert grbl.command("G2 X10 R5 I5") == [b"error:36\r\n"]  # radius form: I unused
+    assert grbl.command("G53 G2 X10 I5") == [b"error:30\r\n"]
+    assert grbl.command("$J=G2 X10 I5 F600") == [b"error:16\r\n"]
+    assert grbl.z() == 0.0 and grbl.status().group(1) == b"Idle"  # nothing moved
+
+
+def test_an_arc_runs_on_the_circle_in_chords_and_ends_at_its_target():
+    """A clockwise half circle from (0, 0) to (-10, 0) about (-5, 0) passes (-5, -5)."""
+    with _emulator(time_scale=0.5) as emulator:  # about a second of wall time
+        grbl = Link(emulator)
+        grbl.port.write(b"G2 X-10 Y0 I-5 J0 F1200\n")  # $110 caps the feed at 500 mm/min
+        seen, answered, state = [], False, b"Run"
+        while not answered or state != b"Idle":
+            grbl.port.write(b"?")
+            line = grbl.line()
+            if line == b"ok\r\n":  # once the last chord is in the 15-block planner
+                answered, line = True, grbl.line()
+            match = STATUS.fullmatch(line)
+            assert match, line
+            seen.append((float(match.group(3)), float(match.group(4))))
+            state = match.group(1)
+        assert seen[-1] == (-10.0, 0.0)
+        assert len(seen) > 10 and min(y for _, y in seen) < -4.0  # under the centre: clockwise
+        for x, y in seen:  # on the circle within the chord tolerance ($12 = 0.002) and a step
+            assert math.hypot(x + 5.0, y) == pytest.approx(5.0, abs=0.002 + 2 / 250)
+        assert grbl.command("$G")[0].startswith(b"[GC:G2 ")
+        grbl.close()
+
+
+def test_probing_without_a_probe_fails_as_the_firmware_does(grbl):
+    assert grbl.command("G38.2 F100") == [b"error:26\r\n"]  # no axis words
+    assert grbl.command("G38.2 Z0 F100") == [b"error:33\r\n"]  # target is the current position
+    assert grbl.command("G38.3 Z-1 F300") == [b"[PRB:0.000,0.000,-1.000:0]\r\n", b"ok\r\n"]
+    assert grbl.status().group(1) == b"Idle"  # G38.3: no contact is no error
+    assert grbl.command("G38.4 Z-2 F300") == [b"ALARM:4\r\n", b"ok\r\n"]  # not in contact
+    assert grbl.z() == -1.0  # no motion
+    assert grbl.command("G0 Z0") == [b"error:9\r\n"]  # ALARM:4 locks G-code
+    assert grbl.command("$X") == [b"[MSG:Caution: Unlocked]\r\n", b"ok\r\n"]
+    reply = grbl.command("G38.2 Z-2 F300")
+    assert reply == [b"ALARM:5\r\n", b"[PRB:0.000,0.000,-1.000:0]\r\n", b"ok\r\n"]
+    assert grbl.z() == -2.0  # moved the whole way: no contact
+    assert grbl.status().group(1) == b"Alarm"
+    assert b"[PRB:0.000,0.000,-1.000:0]\r\n" in grbl.command("$#")
+    assert grbl.command("$G")[0].startswith(b"[GC:G38.2 ")
+
+
+# --- overrides and a brown-out ------------------------------------------------------------
+
+
+def _peak_feed_mm_min(link: Link) -> float:
+    """The highest `FS:` feed while the machine runs."""
+    peak = 0.0
+    while (line := link.report()).startswith(b"<Run"):
+        peak = max(peak, float(line.split(b"FS:")[1].split(b",")[0]))
+    return peak
+
+
+def _next_overrides(link: Link) -> bytes:
+    """The `Ov:` of the next report, or of the one after when that one brings `WCO:` (GRBL
+    puts the overrides on the report after a `WCO:` one)."""
+    for _ in range(2):
+        if b"|Ov:" in (report := link.report()):
+            return report.split(b"|Ov:")[1].split(b"|")[0].rstrip(b">\r\n")
+        assert b"|WCO:" in report, report
+    raise AssertionError("no Ov: in the report after a WCO: one")
+
+
+def test_overrides_scale_the_feed_and_rapid_rates_and_show_in_the_next_report():
+    with _emulator(overrides=BENCH, time_scale=0.25) as emulator:  # moves of about 0.5 s
+        homed = Link(emulator)
+        assert homed.command("$H") == [b"ok\r\n"]
+        homed.port.write(b"\x92" * 9)  # feed -10 % nine times: the 10 % floor
+        assert _next_overrides(homed) == b"10,100,100"
+        assert homed.command("G1 Z-3 F600") == [b"ok\r\n"]
+        assert 50.0 <= _peak_feed_mm_min(homed) <= 60.0  # 10 % of 600 mm/min
+        homed.port.write(b"\x90\x96")  # feed back to 100 %, rapid 50 %
+        assert _next_overrides(homed) == b"100,50,100"
+        assert homed.command("G0 Z-11") == [b"ok\r\n"]
+        assert 250.0 <= _peak_feed_mm_min(homed) <= 300.0  # 50 % of the 600 mm/min rapid rate
+        assert homed.command("G1 Z-19 F600") == [b"ok\r\n"]
+        assert 550.0 <= _peak_feed_mm_min(homed) <= 600.0  # the feed override is 100 % again
+        homed.port.write(b"\x92\x18")
+        homed.port.read_until(BANNER)
+        assert emulator.overrides_pct() == (100, 100, 100)  # a reset restores them
+        homed.close()
+
+
+def test_a_power_cycle_halts_the_motion_and_loses_the_position_while_connected():
+    with _emulator(overrides=BENCH, time_scale=0.1) as emulator:
+        link = Link(emulator)
+        assert link.command("$H") == [b"ok\r\n"]
+        link.command("G53 G1 Z-15 F60")  # 1.4 s of wall time
+        assert _wait_state(link, b"Run").group(1) == b"Run"
+        emulator.power_cycle()
+        assert link.port.read_until(UNLOCK) == BANNER + UNLOCK  # no ALARM:3: a power-up
+        carriage_mm = emulator.carriage_mm()
+        assert link.status().group(0).startswith(b"<Alarm|MPos:0.000,0.000,0.000|")
+        assert link.command("$G")[0].startswith(b"[GC:")  # a round trip later: at rest
+        assert emulator.carriage_mm() == carriage_mm
+        assert -14.0 < carriage_mm - emulator.home_switch_mm < 0.0
+        link.close()
+
+
+def test_make_emulator_without_auto_reset_keeps_the_position_across_connections():
+    with make_emulator("grbl", SCALE, auto_reset=False) as emulator:
+        link = Link(emulator, greet=False)
+        assert link.command("G0 Z-2") == [b"ok\r\n"]
+        assert link.command("G4 P0") == [b"ok\r\n"]
+        link.close()
+        time.sleep(0.05)  # the pty shows the port closed (EIO) only while no client holds it
+        link = Link(emulator, greet=False)
+        assert link.z() == -2.0
+        link.close()

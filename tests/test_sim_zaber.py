@@ -172,10 +172,10 @@ def test_comm_checksum_puts_a_checksum_on_every_message(zaber):
     zaber.port.write(b"/1 set comm.alert 1\n/1 1 move rel 500\n/1 help\n")
     assert checked(zaber.port.readline()) == b"@01 0 OK IDLE WR 0"
     assert checked(zaber.port.readline()) == b"@01 1 OK BUSY WR 0"
-    lines = [checked(zaber.port.readline()) for _ in range(10)]
+    lines = [checked(zaber.port.readline()) for _ in range(11)]
     assert b"!01 1 IDLE WR" in lines  # the alert of the move's end, wherever it fell
     assert sum(line.startswith(b"@01 0 OK ") for line in lines) == 1  # help's reply
-    assert sum(line.startswith(b"#01 0 ") for line in lines) == 8
+    assert sum(line.startswith(b"#01 0 ") for line in lines) == 9  # one line per command
 
 
 def test_identity_and_settings_in_native_units(homed):
@@ -198,12 +198,12 @@ def test_identity_and_settings_in_native_units(homed):
 
 def test_info_lines_follow_the_reply_with_its_id(homed):
     homed.port.write(b"/1 0 42 help\n/1 0 43\n")
-    lines = [homed.port.readline() for _ in range(10)]
+    lines = [homed.port.readline() for _ in range(11)]
     assert lines[0] == b"@01 0 42 OK IDLE -- 0\r\n"
-    info = lines[1:9]
+    info = lines[1:10]
     assert all(re.fullmatch(rb"#01 0 42 \S.*\r\n", line) for line in info), info
-    assert b"#01 0 42 home\r\n" in info
-    assert lines[9] == b"@01 0 43 OK IDLE -- 0\r\n"  # the empty command: all info has come
+    assert b"#01 0 42 home\r\n" in info and b"#01 0 42 move min|max\r\n" in info
+    assert lines[10] == b"@01 0 43 OK IDLE -- 0\r\n"  # the empty command: all info has come
 
 
 def test_alerts_are_off_until_comm_alert_then_sent_when_the_axis_rests():
@@ -320,18 +320,22 @@ def test_fault_stall_sets_fs_and_stops():
 
 
 def test_fault_reset_loses_position_and_sets_wr():
+    """The device resets mid-move: decided by events (the move is one that would run for an
+    hour, and has begun), not by how long the commands took to arrive."""
     with _emulator(faults=Faults(reset_at=3)) as emulator:
         link = Link(emulator)
         assert link.ask("/1 set pos 100000")[4] == b"--"
-        link.ask("/1 move rel 2000")
+        assert link.ask("/1 move vel 200")[3] == b"BUSY"  # 6 µm/s toward the far end (20 mm)
+        while not emulator.carriage_mm() > 0.0:  # it has begun to move
+            time.sleep(0.001)
         link.port.timeout = 0.2
         link.port.write(b"/1\n")  # command 3: the device resets on it and never answers
         assert link.port.readline() == b""
         link.port.timeout = 1.0
         assert link.ask("/1 get pos")[3:] == (b"IDLE", b"WR", b"0")
         carriage = emulator.carriage_mm()
-        assert 0.0 < carriage < 2000 * STEP_MM
-        time.sleep(0.05)
+        assert 0.0 < carriage < 20.0 and not emulator.moving()
+        assert link.ask("/1")[3] == b"IDLE"  # a round trip later, still where it stopped
         assert emulator.carriage_mm() == carriage
 
 
@@ -344,3 +348,31 @@ def test_fault_disconnect_closes_the_pty():
         with pytest.raises(serial.SerialException):
             link.port.write(b"/1 get pos\n")
             link.port.read(1)
+
+
+def test_move_min_and_max_go_to_the_limits_with_or_without_a_reference(zaber):
+    """As the protocol manual gives them (and zaber-motion's `move_max`/`move_min` send them):
+    to limit.max and limit.min, at maxspeed or the speed given; a device without its
+    reference (WR) runs them too."""
+    assert zaber.ask("/1 set limit.max 100000")[2] == b"OK"
+    assert zaber.ask("/1 move max")[2:5] == (b"OK", b"BUSY", b"WR")
+    zaber.wait_idle()
+    assert zaber.ask("/1 get pos")[5] == b"100000"
+    assert zaber.ask("/1 set limit.min 20000")[2] == b"OK"
+    assert zaber.ask("/1 move min 5000")[3] == b"BUSY"
+    zaber.wait_idle()
+    assert zaber.ask("/1 get pos")[5] == b"20000"
+    maxspeed = int(zaber.ask("/1 get maxspeed")[5])
+    assert zaber.ask(f"/1 move max {maxspeed + 1}")[2::3] == (b"RJ", b"BADDATA")
+    assert zaber.ask("/1 move max 0")[2::3] == (b"RJ", b"BADDATA")
+
+
+def test_a_power_cycle_halts_the_axis_and_loses_the_reference(homed):
+    assert homed.ask("/1 move vel 2000")[3] == b"BUSY"
+    while not homed.emulator.carriage_mm() > 0.0:
+        time.sleep(0.001)
+    homed.emulator.power_cycle()
+    assert homed.ask("/1 get pos")[3:] == (b"IDLE", b"WR", b"0")
+    carriage = homed.emulator.carriage_mm()
+    assert homed.ask("/1")[3] == b"IDLE"
+    assert homed.emulator.carriage_mm() == carriage > 0.0

@@ -79,7 +79,7 @@ class Bench:
 
 def grbl_command_lines(emulator: PtyDevice) -> list[str]:
     """Received lines in the emulator's numbering (real-time bytes left out)."""
-    text = bytes(b for b in emulator.received if b not in b"?!~\x18").decode("ascii")
+    text = bytes(b for b in emulator.received if b < 0x80 and b not in b"?!~\x18").decode("ascii")
     return text.split("\n")[:-1]
 
 

@@ -127,3 +127,17 @@ def test_alerts_reach_the_library_when_enabled(emulator, connection):
     assert arrived.wait(2.0)
     assert (alerts[-1].device_address, alerts[-1].axis_number, alerts[-1].status) == (1, 1, "IDLE")
     assert emulator.position_mm() == pytest.approx(5_000 * STEP_MM)
+
+
+def test_move_max_and_move_min_reach_the_limits(emulator, connection):
+    axis = _detect(connection)[0].get_axis(1)
+    axis.home()
+    axis.settings.set("limit.max", 100_000)
+    axis.move_max()
+    assert emulator.position_mm() == pytest.approx(100_000 * STEP_MM)
+    assert axis.get_position(Units.NATIVE) == 100_000
+    axis.settings.set("limit.min", 10_000)
+    axis.move_min()
+    assert emulator.position_mm() == pytest.approx(10_000 * STEP_MM)
+    assert any(line.split(":")[0].endswith("move max") for line in _lines(emulator))
+    assert any(line.split(":")[0].endswith("move min") for line in _lines(emulator))

@@ -14,12 +14,15 @@ Connecting first asks the controller what state it is in (it may have been left 
 feed hold or in an alarm by an earlier session) and says so in one line; `stop` works from every
 state, `resume` ends a feed hold (`~`) and `unlock` clears a GRBL alarm lock without homing
 (`$X`: the position is then unverified). `move` takes a stage reading in mm, or a gap with
-`--gap` (mapped through the profile's geometry), after homing with `--home` (an emulated stage,
-`port = "sim"`, which powers up unhomed on every connection, is homed without asking); it gets
-the same soft-limit check as a plan, before the port is even opened, so a refused move sends
-nothing and exits 2. An unhomed stage refuses `move` (and `zcam acquire`) with exit 1, naming
-`--home`. Ctrl-C during a move holds and stops the stage, then exits 130. Results go to stdout
-(`--json` for machines); device failures exit 1 with one line on stderr.
+`--gap` (mapped through the profile's geometry), after homing with `--home`; it gets the same
+soft-limit check as a plan, before the port is even opened, so a refused move sends nothing and
+exits 2. An unhomed stage refuses `move` (and `zcam acquire`) with exit 1, naming `--home` and
+what keeps a homing between commands on that rig (`serve` for GRBL; an emulated stage, `port =
+"sim"`, starts a fresh emulator that powers up unhomed for every command, so it needs `--home`
+every time). Every report names the reading's `reference` (homed since the controller's last
+reset, unverified, relative to the carriage at power-up on a stage without homing, or none).
+Ctrl-C during a move holds and stops the stage, then exits 130. Results go to stdout (`--json`
+for machines); device failures exit 1 with one line on stderr.
 """
 
 from __future__ import annotations
@@ -72,6 +75,8 @@ def _driver(stage: Any) -> Any:
 def _report(
     profile: Profile, stage: Any, position_mm: float | None, **extra: Any
 ) -> dict[str, Any]:
+    from zcam.rig.devices.stage import describe_reference
+
     driver = _driver(stage)
     report: dict[str, Any] = {"stage": stage.name, "firmware": stage.firmware}
     if state := getattr(driver, "found_state", ""):
@@ -81,6 +86,8 @@ def _report(
     if position_mm is not None:
         report["position_mm"] = position_mm
         report["gap_mm"] = profile.geometry.gap_mm(position_mm)
+    if reference := getattr(driver, "reference", ""):
+        report["reference"] = describe_reference(reference)
     report["soft_limits_mm"] = list(profile.stage.soft_limits_mm)
     return report | extra
 
@@ -141,13 +148,12 @@ def _move(args: argparse.Namespace) -> int:
     position_mm = profile.geometry.stage_mm(args.mm) if args.gap else args.mm
     check_move(profile, position_mm)
     with open_stage(profile) as stage:
-        needs_homing = bool(getattr(stage, "needs_homing", False))
-        if args.home or (needs_homing and profile.stage.is_sim):
-            stage.home()  # an emulated controller powers up unhomed on every connection
-        elif needs_homing:
+        if args.home:
+            stage.home()
+        elif getattr(stage, "needs_homing", False):
             from zcam.rig.devices.stage import not_homed
 
-            raise not_homed(stage.name)
+            raise not_homed(stage, profile.stage)
         readback_mm = _stopping_on_interrupt(
             stage, lambda: stage.move_to(position_mm, profile.plan.settle_s)
         )
@@ -208,8 +214,7 @@ def _serve(args: argparse.Namespace) -> int:
             f"{stage.found_state or 'state unknown'}{homing}) on {stage.lock.socket}; Ctrl-C or "
             f"zcam stage {args.profile} release to stop"
         )
-        while not stage.released.wait(0.2):
-            pass
+        _watch(stage, say)
     except KeyboardInterrupt:
         code = ExitCode.INTERRUPTED
     finally:
@@ -217,6 +222,27 @@ def _serve(args: argparse.Namespace) -> int:
         stage.close()
     say(f"released {settings.port}")
     return code
+
+
+def _watch(stage: Any, say: Callable[[str], None]) -> None:
+    """Serve until released, reading between requests what the controller sends unasked: a
+    reset (a brown-out, a DTR toggle, another program's ctrl-x) is said at once, and the stage
+    is then unhomed until homed again."""
+    trouble = ""
+    while not stage.released.wait(0.2):
+        try:
+            lost = stage.watch()
+        except StageError as exc:
+            if str(exc) != trouble:
+                trouble = str(exc)
+                say(trouble)
+            continue
+        trouble = ""
+        if lost:
+            say(
+                f"controller reset by itself: position lost, the stage is unhomed "
+                f"({stage.found_state or 'state unknown'}); home it again before moving"
+            )
 
 
 def _release(args: argparse.Namespace) -> int:

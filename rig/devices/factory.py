@@ -53,7 +53,7 @@ from zcam.config.stage import GrblStage, StageSettings, ZaberStage
 from zcam.rig.devices.grbl import GrblStageDriver
 from zcam.rig.devices.ownership import is_owned_port
 from zcam.rig.devices.service import OwnedStage, ServiceStage, service_stage
-from zcam.rig.devices.stage import Stage, check_sim_camera, not_homed
+from zcam.rig.devices.stage import Stage, check_acquire_reference, check_sim_camera, not_homed
 from zcam.rig.devices.zaber import ZaberStageDriver
 
 if TYPE_CHECKING:
@@ -125,25 +125,33 @@ def _start_emulator(
         "steps_error_rel": truth.steps_error_rel if truth is not None else 0.0,
         "backlash_mm": truth.backlash_mm if truth is not None else 0.0,
     }
+    emulator = stage_emulator(settings, faults, **mechanics)
+    emulator.start()
+    return emulator
+
+
+def stage_emulator(
+    settings: StageSettings, faults: Faults | None = None, **extra: Any
+) -> GrblEmulator | ZaberEmulator:
+    """The controller a stage block describes, as an emulator (not started): GRBL with
+    `grbl_emulator_settings`, a Zaber with the block's address, resolution and rates and a
+    travel that covers the soft limits; `extra` goes to the emulator's settings (time scale,
+    mechanics, `auto_reset`). What `port = "sim"` and `zcam sim serve --profile` start."""
     if isinstance(settings, GrblStage):
         from zcam.sim.grbl import GrblEmulator
 
-        grbl_config = grbl_emulator_settings(settings, **mechanics)
-        emulator: GrblEmulator | ZaberEmulator = GrblEmulator(grbl_config, faults)
-    else:
-        from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
+        return GrblEmulator(grbl_emulator_settings(settings, **extra), faults)
+    from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 
-        zaber_config = ZaberEmulatorSettings(
-            address=settings.address,
-            microstep_mm=1.0 / settings.microsteps_per_mm,
-            max_speed_mm_s=settings.max_speed_mm_s,
-            accel_mm_s2=settings.accel_mm_s2,
-            travel_mm=max(20.0, settings.soft_limits_mm[1] + 1.0),
-            **mechanics,
-        )
-        emulator = ZaberEmulator(zaber_config, faults)
-    emulator.start()
-    return emulator
+    zaber_config = ZaberEmulatorSettings(
+        address=settings.address,
+        microstep_mm=1.0 / settings.microsteps_per_mm,
+        max_speed_mm_s=settings.max_speed_mm_s,
+        accel_mm_s2=settings.accel_mm_s2,
+        travel_mm=max(20.0, settings.soft_limits_mm[1] + 1.0),
+        **extra,
+    )
+    return ZaberEmulator(zaber_config, faults)
 
 
 SIM_GRBL_SETTINGS: dict[int, float] = {20: 1.0, 21: 1.0, 22: 1.0}
@@ -162,16 +170,19 @@ def grbl_emulator_settings(
     (`SIM_GRBL_SETTINGS`), the block's rates, steps per mm, homing direction and pull-off, a
     travel (`$13x`) whose workspace covers the soft limits, then the block's own
     `controller_settings`. Homing leaves the motor at the home reading scaled by the steps
-    error, so the carriage is at 0 at stage reading 0 (where sim.truth's D0 is the gap).
-    `extra` goes to `GrblEmulatorSettings` (`auto_reset`, `boot_s`, …)."""
+    error, so the carriage is at 0 at stage reading 0 (where sim.truth's D0 is the gap); a
+    stage without homing (`homing = "none"`, no soft limits either) powers up with the carriage
+    there. `extra` goes to `GrblEmulatorSettings` (`auto_reset`, `boot_s`, …)."""
     from zcam.sim.grbl import GrblEmulatorSettings
 
     axis = settings.axis_index
     low, high = settings.soft_limits_mm
     far_mm = low if settings.home_sign > 0 else high
     travel_mm = max(20.0, math.ceil(abs(settings.switch_reading_mm - far_mm)) + 1.0)
+    if not settings.homes:
+        extra.setdefault("power_on_carriage_mm", 0.0)
     overrides = (
-        SIM_GRBL_SETTINGS
+        (SIM_GRBL_SETTINGS if settings.homes else {21: 1.0})
         | {
             110 + axis: settings.max_speed_mm_s * 60.0,
             120 + axis: settings.accel_mm_s2,
@@ -306,6 +317,7 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
     homed only when asked.
     """
     check_sim_camera(profile.camera.kind, profile.stage.port)
+    check_acquire_reference(profile.stage)
     if profile.stage.is_sim:
         from zcam.rig.devices.simulated import open_sim_rig
 
@@ -321,7 +333,7 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
         if home:
             stage.home()
         elif stage.needs_homing:
-            raise not_homed(stage.name)
+            raise not_homed(stage, profile.stage)
         if profile.camera.kind == "sim":
             from zcam.rig.devices.simulated import camera_at_reading
 

@@ -35,10 +35,34 @@ is acknowledged and a `?` read-back reports Idle at the rounded target within th
 
 Safety. A target outside the soft limits or the controller's workspace is refused before any
 byte is sent; so is a homing cycle that would cross the soft limits (`check_homing_move`, with
-the controller's own `$23`). A banner that arrives unasked means the controller reset and lost
-its position: moves are refused until `home()` or `unlock()` (the user's explicit `$X`). An alarm
-on connect locks moves the same way; `$X` is never sent on the driver's own initiative. Startup
-lines that change units or distance mode or move are refused on connect.
+the controller's own `$23`). Startup lines that change units or distance mode or move are
+refused on connect.
+
+Trusting a position (DESIGN.md §6). MPos restarts at 0 wherever the carriage is whenever the
+controller resets (an Arduino resets GRBL each time its port opens; `$22=0` does not lock it
+afterwards), so with a homing cycle (`homing = "cycle"`) a reading is trusted only once this
+driver has seen `$H` complete since the controller's last reset (`reference` "homed"): every
+connection starts unhomed, and moves are refused (StageNotHomed) until `home()`, or `unlock()`
+(the user's explicit `$X`: "unverified"). A profile with a homing cycle is refused against a
+controller with `$22=0`, one without (`homing = "none"`, readings relative to the carriage at
+the controller's last power-up or reset: "power-up") against `$22=1`. A reset that shows itself
+later, by its banner or its `[MSG:'$H'|'$X' to unlock]`, marks the position lost: moves are
+refused until `home()` (or `unlock()`), and when it arrives while a line of the driver's is
+pending (which the reset controller may have taken as a motion from its new zero) the driver
+soft-resets it at once, so nothing keeps moving. An alarm locks moves the same way; `$X` is
+never sent on the driver's own initiative.
+
+Overrides and timeouts. Another program may have left the feed or rapid override at another
+value (`Ov:` in a status report; it survives between connections on a board that does not
+reset): before its first move, and whenever a report shows them off 100 %, the driver sets both
+back to 100 % (real-time 0x90 and 0x95), as it sets G21 and G90 in every block, so that its
+timeouts and the plan's estimates hold. A move that times out while the controller still moves
+is stopped (feed hold, wait for rest, the `stop()` sequence) and the error says so.
+
+`$10=0` (reports in WPos). MPos is WPos + WCO; GRBL sends `WCO:` on the first report after a
+reset, right after an offset changes, and at least every 10th report (30th while busy), so the
+driver asks `?` again until a report with `WCO:` has come (it never writes `$10`, an EEPROM
+setting that other software may rely on).
 """
 
 from __future__ import annotations
@@ -61,6 +85,7 @@ from zcam.rig.errors import (
     StageDisconnected,
     StageError,
     StageLimit,
+    StageNotHomed,
     StageRejected,
     StageTimeout,
 )
@@ -72,6 +97,8 @@ STATUS_QUERY = b"?"
 FEED_HOLD = b"!"
 CYCLE_START = b"~"
 SOFT_RESET = b"\x18"
+FEED_OVERRIDE_100 = b"\x90"
+RAPID_OVERRIDE_100 = b"\x95"
 TRANSIENT_RETRIES = 2
 MM_PER_INCH = 25.4
 _READ_SLICE_S = 0.05
@@ -83,6 +110,10 @@ _MOVING = ("Run", "Jog", "Home")
 _IDENTIFIABLE = ("Idle", "Alarm")  # $I and $N answer error:8 in any other state
 _RESETTING_ALARMS = (3, 6, 7, 8, 9, 10)  # the controller resets (banner) right after these
 _STOP_COMMANDS = ("!", "~", "ctrl-x")
+_QUERIES = ("?", "!", "~", "ctrl-x", "probe", "watch")  # a reset seen here stops nothing
+_LOSSLESS_ALARMS = (2, 4, 5)  # soft limit, probe: GRBL keeps the machine position
+_WCO_REPORTS = 31  # GRBL sends WCO: at least every 30th report, even while busy
+_UNLOCK_MESSAGE = "to unlock"
 
 ERROR_MESSAGES: dict[int, str] = {
     1: "G-code words consist of a letter and a value; letter was not found",
@@ -342,7 +373,12 @@ class GrblStageDriver:
         self._identified = False
         self._alarm_lock = False
         self._position_lost = False
+        self._homed = False
+        self._unverified = False
         self._expect_reset = False
+        self._after_banner = False
+        self._overrides_reset = False
+        self.overrides: tuple[int, ...] | None = None
         self._dirty = False
         self._marker = 0
         self._stop_requested = threading.Event()
@@ -359,8 +395,24 @@ class GrblStageDriver:
 
     @property
     def needs_homing(self) -> bool:
-        """True after a spontaneous reset or an alarm, until `home()` or `unlock()`."""
-        return self._position_lost or self.alarm_code is not None or self._alarm_lock
+        """True while moves are refused for want of a reference: with a homing cycle, until
+        this driver has seen one since the controller's last reset (or `unlock()`); in either
+        mode after a reset mid-session or an alarm, until `home()` or `unlock()`."""
+        if self._position_lost or self.alarm_code is not None or self._alarm_lock:
+            return True
+        return self.settings.homes and not (self._homed or self._unverified)
+
+    @property
+    def reference(self) -> str:
+        """What a reading is relative to (rig.devices.stage.REFERENCES): `homed` (a homing
+        cycle since the controller's last reset), `unverified` (unlocked with `$X`),
+        `power-up` (no homing: the carriage at the controller's last power-up or reset) or
+        `none` (moves refused)."""
+        if self.needs_homing:
+            return "none"
+        if not self.settings.homes:
+            return "power-up"
+        return "homed" if self._homed else "unverified"
 
     @property
     def identified(self) -> bool:
@@ -386,6 +438,8 @@ class GrblStageDriver:
         with self.transport.lock:
             self._banner, self._identified, self._map = "", False, None
             self.alarm_code, self._alarm_lock = None, False
+            self._position_lost, self._homed, self._unverified = False, False, False
+            self._overrides_reset, self.overrides, self._wco_mm = False, None, None
             self._connect_once()
 
     def _retry_transient(self, what: str, attempt: Callable[[], None]) -> None:
@@ -446,8 +500,8 @@ class GrblStageDriver:
                 if reply.kind is ReplyKind.BANNER:
                     self._banner = reply.line
                 elif reply.kind is ReplyKind.ALARM:
-                    self.alarm_code = reply.code
-                elif reply.kind is ReplyKind.MESSAGE and "unlock" in reply.value:
+                    self._record_alarm(reply.code)
+                elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
                     self._alarm_lock = True
                 elif reply.status is not None:
                     return reply.status
@@ -517,6 +571,8 @@ class GrblStageDriver:
                     same = int(have) == int(wanted)
             else:
                 same = abs(have - wanted) <= 1e-6 * max(1.0, abs(wanted))
+            if not same and number == 22:
+                raise StageRejected(self.name, "$$", f"$22={have:g}", _homing_mismatch(profile))
             if not same:
                 raise StageRejected(
                     self.name,
@@ -535,6 +591,8 @@ class GrblStageDriver:
         s, i = self.controller_settings, self.axis_index
         steps, travel, pulloff = s[100 + i], s.get(130 + i, 0.0), s.get(27, 1.0)
         negative = bool(int(s.get(23, 0)) & (1 << i))
+        if not self.settings.homes:  # readings are MPos, from the carriage at the last reset
+            return MachineMap(0.0, steps, 0.0, None)
         if "Z" in self.build_options:  # homing force origin: MPos 0 at home
             home_mpos = 0.0
             workspace = (0.0, travel) if negative else (-travel, 0.0)
@@ -552,6 +610,35 @@ class GrblStageDriver:
         """Release the port. Safe to call twice."""
         self.transport.close()
 
+    def notice_unasked(self) -> bool:
+        """Read the lines the controller sent while no command was under way (a service calls
+        this between requests): a banner or an alarm-lock message marks the position lost at
+        once. True when the position was lost by what was read."""
+        with self.transport.lock:
+            lost = self._position_lost
+            while True:
+                try:
+                    line = self.transport.read_line(_PROBE_INTERVAL_S / 5)
+                except TransportClosed as exc:
+                    raise StageDisconnected(self.name, "watch", detail=str(exc)) from exc
+                if line is None:
+                    return self._position_lost and not lost
+                try:
+                    reply = parse_reply(line)
+                except GrblReplyError:
+                    self._dirty = True
+                    continue
+                if reply.kind is ReplyKind.BANNER:
+                    self._on_banner("watch", reply, pending=False)
+                elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
+                    self._on_unlock_message("watch", reply, pending=False)
+                elif reply.kind is ReplyKind.ALARM:
+                    self._note_alarm(reply)
+                elif reply.status is not None:
+                    self._note_report(reply.status)
+                else:
+                    self._dirty = True  # a late reply: resynchronise before the next line
+
     # motion
 
     def move_to(self, position_mm: float, settle_s: float = 0.0) -> float:
@@ -566,19 +653,66 @@ class GrblStageDriver:
             feed = self._max_speed_mm_s * 60
             command = f"G21 G90 G53 G1 {self.settings.axis}{mpos_mm:.{decimals}f} F{feed:.1f}"
             self._check_workspace(command, mpos_mm, machine)
+            self._reset_overrides(command)
             start_mm = self._last_position_mm
             if start_mm is None:
                 start_mm = self._reading(self._status(command))
-            self._command(command, self.settings.reply_timeout_s)
             motion_s = move_duration_s(
                 target_mm - start_mm, self._max_speed_mm_s, self._accel_mm_s2
             )
-            self._command("G4 P0", motion_s + self.settings.timeout_margin_s)
+            try:
+                self._command(command, self.settings.reply_timeout_s)
+                self._command("G4 P0", motion_s + self.settings.timeout_margin_s)
+            except StageTimeout as exc:
+                raise self._stopped_after_timeout(command, exc) from exc
             readback_mm = self._settled_position(command, target_mm)
             self.found_state, self.state_note = "Idle", ""
         if settle_s > 0:
             time.sleep(settle_s)
         return readback_mm
+
+    def _reset_overrides(self, command: str) -> None:
+        """Feed and rapid overrides back to 100 % (real-time bytes) before the first move and
+        whenever a report showed them elsewhere: the timeouts assume the programmed feed."""
+        off = self.overrides is not None and self.overrides[:2] != (100, 100)
+        if self._overrides_reset and not off:
+            return
+        if off and self.overrides is not None:
+            feed, rapid = self.overrides[:2]
+            log.warning(
+                "%s: feed override %d %%, rapid override %d %% (Ov:, left by another program); "
+                "set back to 100 %%",
+                self.name,
+                feed,
+                rapid,
+            )
+        self._write(FEED_OVERRIDE_100 + RAPID_OVERRIDE_100, command)
+        self._overrides_reset, self.overrides = True, None
+
+    def _stopped_after_timeout(self, command: str, exc: StageTimeout) -> StageTimeout:
+        """The error for a move that timed out: first stop the stage if it still moves (feed
+        hold, then the stop sequence), and say what happened."""
+        detail = exc.detail
+        try:
+            state = self._status(command).state
+        except StageError as probe:
+            detail += f"; no status after it ({probe.detail}): stop it (zcam stage PROFILE stop)"
+            return StageTimeout(self.name, exc.command, exc.reply, detail)
+        if state not in (*_MOVING, "Hold"):
+            return StageTimeout(
+                self.name, exc.command, exc.reply, f"{detail}; the stage is {state}"
+            )
+        try:
+            self._write(FEED_HOLD, "!")
+            self._settle_hold()
+            where = f" at reading {self._reading(self._status('!')):.4f} mm"
+        except StageError as stop:
+            detail += f"; the stage was still moving ({state}) and stopping it failed: {stop}"
+            return StageTimeout(self.name, exc.command, exc.reply, detail)
+        finally:
+            self._dirty, self._last_position_mm = True, None
+        detail += f"; the stage was still moving ({state}): stopped it (feed hold){where}"
+        return StageTimeout(self.name, exc.command, exc.reply, detail)
 
     def _check_workspace(self, command: str, mpos_mm: float, machine: MachineMap) -> None:
         if machine.workspace_mm is None:
@@ -632,7 +766,14 @@ class GrblStageDriver:
 
     def home(self) -> None:
         """Run `$H` and wait for it (checked first: the cycle must not cross the soft limits);
-        clears a reset or alarm condition."""
+        clears a reset or alarm condition. Refused for a stage without homing."""
+        if not self.settings.homes:
+            raise StageRejected(
+                self.name,
+                "$H",
+                detail='stage.homing = "none": this stage has no homing cycle (its readings are '
+                "relative to the carriage at the controller's last power-up or reset)",
+            )
         self._refuse_while_stopping("$H")
         with self.transport.lock:
             self._prepare_for_line("$H")
@@ -642,6 +783,7 @@ class GrblStageDriver:
             self._retry_transient("homing", self._home_once)
 
     def _home_once(self) -> None:
+        self._homed = False
         self._command("$H", self._homing_timeout_s())
         self._position_lost = False
         self.alarm_code = None
@@ -658,6 +800,7 @@ class GrblStageDriver:
                 f"homing ended at reading {reading_mm:.4f} mm, not at home_position_mm "
                 f"{machine.home_reading_mm} mm: check $23, $27 and the firmware's homing options",
             )
+        self._homed, self._unverified = True, False
         self._last_position_mm = reading_mm
 
     def unlock(self) -> None:
@@ -669,6 +812,7 @@ class GrblStageDriver:
             self._position_lost = False
             self.alarm_code = None
             self._alarm_lock = False
+            self._unverified = not self._homed
             self._last_position_mm = None
             self.found_state, self.state_note = "Idle", ""
         log.warning("%s: unlocked without homing ($X): the position is not verified", self.name)
@@ -769,7 +913,7 @@ class GrblStageDriver:
             self._write(SOFT_RESET, "ctrl-x")
             with self.transport.lock:
                 self._await_banner("ctrl-x")
-                self._position_lost = True
+                self._position_lost, self._homed, self._unverified = True, False, False
                 self._last_position_mm = None
         finally:
             self._stop_requested.clear()
@@ -786,7 +930,10 @@ class GrblStageDriver:
             raise StageError(self.name, command, detail="interrupted by stop()")
 
     def _ready(self, command: str) -> MachineMap:
-        """Refuse (without sending) a move the controller's state does not allow."""
+        """Refuse (without sending) a move the controller's state does not allow, or one from
+        a position no homing cycle has referenced since the controller's last reset (input
+        that arrived meanwhile, a banner among it, counts first)."""
+        self._drain(command)
         if self._position_lost:
             raise StageDisconnected(
                 self.name,
@@ -809,6 +956,14 @@ class GrblStageDriver:
         self._ensure_identified(command)
         if self.found_state == "Check":
             raise StageRejected(self.name, command, "<Check>", STATE_NOTES["Check"])
+        if self.settings.homes and not (self._homed or self._unverified):
+            raise StageNotHomed(
+                self.name,
+                command,
+                detail="not homed: this connection has seen no homing cycle since the "
+                "controller's last reset (MPos restarts at 0 wherever the carriage is); home() "
+                "first, or unlock() to move unverified",
+            )
         return self._require_map()
 
     def _ensure_identified(self, command: str) -> None:
@@ -871,15 +1026,22 @@ class GrblStageDriver:
         return self._require_map().reading_mm(self._machine_position(status))
 
     def _machine_position(self, status: StatusReport) -> float:
-        if status.wco_mm is not None:
-            self._wco_mm = status.wco_mm
+        self._note_report(status)
         if status.mpos_mm is not None:
             return status.mpos_mm[self.axis_index]
         if status.wpos_mm is not None and self._wco_mm is not None:
             return status.wpos_mm[self.axis_index] + self._wco_mm[self.axis_index]
-        raise StageRejected(
-            self.name, "?", "", "status reports WPos without a WCO yet; set $10=1 to report MPos"
-        )
+        raise StageRejected(self.name, "?", "", "status reports WPos without a WCO yet")
+
+    def _note_report(self, status: StatusReport) -> None:
+        """Keep the work offset (`WCO:`) and the overrides (`Ov:`) a report carries."""
+        if status.wco_mm is not None:
+            self._wco_mm = status.wco_mm
+        if (text := status.fields.get("Ov")) is not None:
+            try:
+                self.overrides = tuple(int(value) for value in text.split(","))
+            except ValueError:
+                log.debug("%s: unreadable overrides %r", self.name, text)
 
     def _write(self, data: bytes, command: str) -> None:
         try:
@@ -902,9 +1064,13 @@ class GrblStageDriver:
             except GrblReplyError:
                 continue
             if reply.kind is ReplyKind.BANNER:
-                self._on_banner(command, reply)
+                self._on_banner(command, reply, pending=False)
+            elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
+                self._on_unlock_message(command, reply, pending=False)
             elif reply.kind is ReplyKind.ALARM:
                 self._note_alarm(reply)
+            elif reply.status is not None:
+                self._note_report(reply.status)
         if dropped:
             log.debug("%s: dropped stale input %r", self.name, dropped)
 
@@ -929,22 +1095,58 @@ class GrblStageDriver:
                 self._dirty = True
                 raise _garbled(self.name, command, line, f"malformed reply ({exc})") from exc
             if reply.kind is ReplyKind.BANNER:
-                self._on_banner(command, reply)
+                self._on_banner(command, reply, pending=command not in _QUERIES)
+            elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
+                self._on_unlock_message(command, reply, pending=command not in _QUERIES)
+            elif reply.kind is not ReplyKind.MESSAGE:
+                self._after_banner = False
             return reply
 
-    def _on_banner(self, command: str, reply: GrblReply) -> None:
+    def _on_banner(self, command: str, reply: GrblReply, pending: bool) -> None:
+        """The banner ends every reset: expected after the driver's own (or on connect), else
+        the controller reset by itself (power, DTR, another program) and lost its position."""
         self._banner = reply.line
         if self._expect_reset or command == "probe":
             self._expect_reset = False
+            self._after_banner = True
             return
-        self._position_lost = True
-        self._dirty = True
-        self._last_position_mm = None
+        self._reset_seen(command, reply, pending, "banner")
+
+    def _on_unlock_message(self, command: str, reply: GrblReply, pending: bool) -> None:
+        """`[MSG:'$H'|'$X' to unlock]` follows the banner of a reset into the alarm lock; one
+        that follows no banner shows a reset whose banner was lost."""
+        self._alarm_lock = True
+        if self._after_banner or command == "probe":
+            self._after_banner = False
+            return
+        self._reset_seen(command, reply, pending, "its alarm-lock message")
+
+    def _reset_seen(self, command: str, reply: GrblReply, pending: bool, sign: str) -> None:
+        """A reset that the driver did not cause: the position is lost. When a line of the
+        driver's is pending, the reset controller may have taken it as a motion from its new
+        zero, so it is soft-reset at once; a status query or a stop just notes it."""
+        self._position_lost, self._homed, self._unverified = True, False, False
+        self._dirty, self._last_position_mm, self._wco_mm = True, None, None
+        self._overrides_reset = False
+        self._after_banner = reply.kind is ReplyKind.BANNER  # its alarm-lock message may follow
+        log.warning("%s: controller reset mid-session (%s): position lost", self.name, sign)
+        if not pending:
+            if command in _QUERIES:
+                return
+            raise StageDisconnected(
+                self.name,
+                command,
+                reply.line,
+                f"controller reset mid-session ({sign}); position lost: home() or unlock() first",
+            )
+        self._soft_reset(command)
         raise StageDisconnected(
             self.name,
             command,
             reply.line,
-            "controller reset mid-session (banner); position lost: home() or unlock() first",
+            f"controller reset mid-session ({sign}) while {command!r} was pending; position "
+            "lost, and the controller was reset again at once in case it had taken that line "
+            "as a motion: home() or unlock() first",
         )
 
     def _command(self, line: str, timeout_s: float) -> list[GrblReply]:
@@ -1023,11 +1225,17 @@ class GrblStageDriver:
                 return
 
     def _note_alarm(self, reply: GrblReply) -> None:
-        self.alarm_code = reply.code
+        self._record_alarm(reply.code)
         self._dirty = True
         self._last_position_mm = None
         if reply.code in _RESETTING_ALARMS:
             self._expect_reset = True
+
+    def _record_alarm(self, code: int | None) -> None:
+        """An alarm locks moves; all but a soft-limit or probe alarm also lose the homing."""
+        self.alarm_code = code
+        if code not in _LOSSLESS_ALARMS:
+            self._homed = self._unverified = False
 
     def _check_alarm(self, command: str, reply: GrblReply) -> None:
         if reply.kind is ReplyKind.ALARM:
@@ -1037,7 +1245,21 @@ class GrblStageDriver:
             )
 
     def _status(self, command: str) -> StatusReport:
-        """Ask `?` and return the status report (other lines in between are tolerated)."""
+        """Ask `?` and return the status report (other lines in between are tolerated); with
+        WPos reports (`$10=0`), ask again until one has brought the WCO."""
+        for _ in range(_WCO_REPORTS):
+            status = self._one_status(command)
+            self._note_report(status)
+            if status.mpos_mm is not None or self._wco_mm is not None:
+                return status
+        raise StageRejected(
+            self.name,
+            f"{command} (?)",
+            "",
+            f"status reports WPos ($10=0) and no WCO in {_WCO_REPORTS} reports",
+        )
+
+    def _one_status(self, command: str) -> StatusReport:
         self._drain(command)
         self._write(STATUS_QUERY, command)
         deadline = time.monotonic() + self.settings.reply_timeout_s
@@ -1066,11 +1288,25 @@ class GrblStageDriver:
                 self._expect_reset = False
                 raise StageTimeout(self.name, command, detail="no banner after soft reset")
             if reply.kind is ReplyKind.ALARM:
-                self.alarm_code = reply.code
+                self._record_alarm(reply.code)
                 self._alarm_lock = True
-            elif reply.kind is ReplyKind.MESSAGE and "unlock" in reply.value:
+            elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
                 self._alarm_lock = True
-        self._dirty = True
+        self._dirty, self._wco_mm = True, None
+
+
+def _homing_mismatch(profile: GrblSettings) -> str:
+    if profile.homes:
+        return (
+            'stage.homing = "cycle" (the profile homes the stage), but the controller has $22=0: '
+            "homing is disabled, $H cannot run and the position after every reset is wherever "
+            'the carriage was; enable it on the controller ($22=1), or set stage.homing = "none" '
+            "if the rig has no homing switch"
+        )
+    return (
+        'stage.homing = "none", but the controller has $22=1 (homing enabled: it locks in alarm '
+        'after every reset); set $22=0 on it, or stage.homing = "cycle" to home it'
+    )
 
 
 def _describe_setting(number: int, axis: int) -> str:

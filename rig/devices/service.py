@@ -14,7 +14,7 @@ threads) through which other commands reach it. Two kinds of owner:
 Protocol: one JSON object per line each way. A request is `{"op": NAME, "args": [...],
 "from": COMMAND LINE}`; a reply is `{"ok": true, "result": …, "state": {…}}` or `{"ok": false,
 "error": {"type": CLASS, "device", "command", "reply", "detail"}}`, `state` being what the
-client shows (needs_homing, found_state, state_note, firmware). Requests from one connection (a
+client shows (needs_homing, reference, found_state, state_note, firmware). Requests from one connection (a
 session) run one at a time, and the service runs one request at a time across sessions, except
 `stop`, which goes straight to the driver from any state: the driver's feed hold is a real-time
 byte that its short raw-write lock lets out while another thread waits for a reply
@@ -152,6 +152,10 @@ class OwnedStage:
         return bool(self.driver.needs_homing)
 
     @property
+    def reference(self) -> str:
+        return str(getattr(self.driver, "reference", ""))
+
+    @property
     def found_state(self) -> str:
         return str(getattr(self.driver, "found_state", ""))
 
@@ -225,6 +229,18 @@ class OwnedStage:
 
     def emergency_stop(self) -> None:
         self.driver.emergency_stop()
+
+    def watch(self) -> bool:
+        """Between requests, let the driver read what the controller sent unasked (a reset's
+        banner marks the stage unhomed at once, not at the next request); True when the stage
+        lost its reference meanwhile."""
+        notice = getattr(self.driver, "notice_unasked", None)
+        if notice is None or not self._busy.acquire(blocking=False):
+            return False
+        try:
+            return bool(notice())
+        finally:
+            self._busy.release()
 
     def _driver_op(self, name: str) -> Callable[[], Any]:
         method = getattr(self.driver, name, None)
@@ -385,6 +401,7 @@ class OwnedStage:
     def _state(self) -> dict[str, Any]:
         return {
             "needs_homing": self.needs_homing,
+            "reference": self.reference,
             "found_state": self.found_state,
             "state_note": self.state_note,
             "firmware": self.firmware,
@@ -478,6 +495,8 @@ def request_release(port: str, owner: Holder) -> None:
 class ServiceStage:
     """A Stage served by `zcam stage PROFILE serve` in another process."""
 
+    served = True
+
     def __init__(self, settings: StageSettings, owner: Holder) -> None:
         self.settings = settings
         self.port = settings.port
@@ -488,6 +507,7 @@ class ServiceStage:
         self.state_note = ""
         self.identified = True
         self._needs_homing = False
+        self.reference = ""
         self._firmware = ""
         self._client = _Client(owner, settings.port)
 
@@ -510,6 +530,7 @@ class ServiceStage:
         reply = self._client.request(op, *args)
         state = reply.get("state") or {}
         self._needs_homing = bool(state.get("needs_homing", self._needs_homing))
+        self.reference = str(state.get("reference", self.reference))
         self.found_state = str(state.get("found_state", self.found_state))
         self.state_note = str(state.get("state_note", self.state_note))
         self._firmware = str(state.get("firmware", self._firmware))

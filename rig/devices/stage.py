@@ -10,6 +10,12 @@ travels in the profile's `home_direction` to the switch one pull-off beyond `hom
 and both lie at or beyond the soft limits on that side. Started from anywhere in the soft range it
 therefore only moves away from the range's other end (the mask's side, which the profile checks
 through its geometry, config.stage.check_homing_geometry).
+
+A reading is only as good as its reference (`REFERENCES`; DESIGN.md §6): a homing cycle since the
+controller's last reset (`homed`), none for a stage without homing (`power-up`: relative to the
+carriage when the controller last powered up or reset), the user's `$X` (`unverified`), or
+nothing (`none`: moves refused). Every status line names it; `zcam acquire` takes a stage without
+homing only when its profile confirms it (`check_acquire_reference`).
 """
 
 from __future__ import annotations
@@ -69,15 +75,70 @@ def check_homing_move(
         )
 
 
-def not_homed(device: str) -> StageNotHomed:
+REFERENCES: dict[str, str] = {
+    "homed": "homed since the controller's last reset",
+    "unverified": "unlocked without homing ($X): the position is not verified",
+    "power-up": "no homing: readings are relative to where the carriage was when the "
+    "controller last powered up or reset",
+    "none": "not homed since the controller's last reset: moves are refused",
+}
+"""What a stage reading is relative to, by the drivers' `reference` word."""
+
+
+def describe_reference(reference: str) -> str:
+    """The status line's `reference` value: the word and what it means."""
+    meaning = REFERENCES.get(reference)
+    return f"{reference} ({meaning})" if meaning else reference
+
+
+def not_homed(stage: object, settings: StageSettings) -> StageNotHomed:
     """The refusal of a move or an acquisition on a stage that must be homed first, naming
-    the command-line flag (the same from `zcam stage … move` and `zcam acquire`)."""
+    the command-line flag (the same from `zcam stage … move` and `zcam acquire`), and what
+    keeps a homing for the next command on this kind of rig: `serve` for a GRBL board (which
+    resets when its port opens, and forgets between connections a homing it did not lose), a
+    fresh emulator per command for `port = "sim"`, and the device's own reference on a Zaber
+    (which has no `unlock`)."""
+    served = bool(getattr(stage, "served", False))
+    if settings.kind == "zaber":
+        why = "the device reports WR: no reference position since it powered up"
+        keep = "zcam stage PROFILE home once: a Zaber keeps its reference between commands"
+        last_resort = ""
+    elif settings.is_sim:
+        why = 'port = "sim" starts a fresh emulator for every command, which powers up unhomed'
+        keep = "to keep one controller homed between commands, serve an emulator with zcam sim "
+        keep += "serve grbl and zcam stage PROFILE serve"
+        last_resort = ""
+    elif served:
+        why = "its controller reset or alarmed since the service homed it, or it was never homed"
+        keep = "zcam stage PROFILE home through the service"
+        last_resort = "; zcam stage PROFILE unlock if it cannot home: its position is unverified"
+    else:
+        why = (
+            "this command's connection has seen no homing cycle since the controller's last "
+            "reset (an Arduino's GRBL resets whenever its port opens, and a homing done through "
+            "an earlier command is not carried over)"
+        )
+        keep = (
+            "start zcam stage PROFILE serve (in a terminal of its own) and home through it, so "
+            "that the homing survives between commands"
+        )
+        last_resort = "; zcam stage PROFILE unlock if it cannot home: its position is unverified"
+    name = str(getattr(stage, "name", stage))
     return StageNotHomed(
-        device,
-        "move",
-        detail="the stage is not homed (its controller reset or is in alarm, so its position "
-        "is unknown); add --home to home it first, or run zcam stage PROFILE home (zcam stage "
-        "PROFILE unlock if it cannot home: its position is then unverified)",
+        name, "move", detail=f"the stage is not homed ({why}); add --home, or {keep}{last_resort}"
+    )
+
+
+def check_acquire_reference(settings: StageSettings) -> None:
+    """Refuse (InputError) an acquisition on a stage without homing unless its profile
+    confirms it (`acquire_without_homing`): its readings count from wherever the carriage was
+    when the controller last powered up or reset."""
+    if settings.homes or getattr(settings, "acquire_without_homing", False):
+        return
+    raise InputError(
+        'stage.homing: "none": its readings are relative to where the carriage was when the '
+        "controller last powered up or reset (an Arduino resets whenever its port opens), not "
+        "to a homing switch; set stage.acquire_without_homing = true to acquire on them anyway"
     )
 
 

@@ -30,8 +30,13 @@ Safety. Soft limits are checked before any byte is sent. `home` travels toward s
 to the home sensor and must end reading 0 (`home_reading_mm`), else it is an alarm and the stage
 stays unhomed. `WR` (no reference position) means
 the stage is not homed: absolute moves are refused until `home()`, unless the profile sets
-`allow_unhomed`. `WR` appearing after the stage was homed means the device reset and lost its
-position: moves are refused until `home()`. A fault flag (`F…`) during motion is an alarm.
+`allow_unhomed` (readings are then relative to the carriage at the device's power-up:
+`reference` "power-up"). The device keeps its reference between connections (it does not reset
+when its port opens), so a stage homed by an earlier command stays homed (`reference` "homed").
+`WR` appearing after the stage was homed means the device reset and lost its position: moves
+are refused until `home()`, and when the reply that shows it answers a motion command (which a
+device without its reference still runs) the axis is stopped at once. A fault flag (`F…`)
+during motion is an alarm.
 """
 
 from __future__ import annotations
@@ -57,6 +62,7 @@ from zcam.rig.errors import (
 log = logging.getLogger(__name__)
 
 MIN_FIRMWARE = 6.0
+MOTION_COMMANDS = ("move", "home")
 NO_WARNING = "--"
 NOT_HOMED = "WR"
 HOME_DIRECTION = -1  # `home` seeks the home sensor at the low end of the travel, then reads 0
@@ -206,6 +212,14 @@ class ZaberStageDriver:
     def needs_homing(self) -> bool:
         """True while absolute moves are refused: not homed (and not allowed), or reset."""
         return self._position_lost or not (self.homed or self.settings.allow_unhomed)
+
+    @property
+    def reference(self) -> str:
+        """What a reading is relative to (rig.devices.stage.REFERENCES): `homed` (the device
+        has its reference), `power-up` (WR, moves allowed by `allow_unhomed`), `none`."""
+        if self.needs_homing:
+            return "none"
+        return "homed" if self.homed else "power-up"
 
     # connection
 
@@ -391,8 +405,15 @@ class ZaberStageDriver:
         if flag == NOT_HOMED and self.homed:
             self.homed = False
             self._position_lost = True
+            stopped = ""
+            if command.startswith(MOTION_COMMANDS):
+                self._request("stop", check=False)  # the device runs moves without a reference
+                stopped = "; the axis was stopped at once"
             raise StageDisconnected(
-                self.name, command, reply.line, "device reset (WR after homing); home() first"
+                self.name,
+                command,
+                reply.line,
+                f"device reset (WR after homing){stopped}; home() first",
             )
         if flag.startswith("F"):
             raise StageAlarm(
