@@ -30,7 +30,7 @@ from zcam.rig.devices import ownership
 from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.service import ServiceStage
 from zcam.rig.errors import StageLimit
-from zcam.sim.grbl import GrblEmulator
+from zcam.sim.grbl import GrblEmulator, GrblEmulatorSettings
 from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e]
@@ -78,18 +78,25 @@ weights = [100.0]
 
 
 class Bench:
-    """An auto-resetting GRBL emulator in this process and a bench profile on its pty."""
+    """A GRBL emulator in this process (auto-resetting unless told otherwise, as the one its
+    `text` describes, or `emulator` settings) and a bench profile on its pty."""
 
-    def __init__(self, tmp_path: Path, speed_mm_s: float = SPEED_MM_S) -> None:
+    def __init__(
+        self,
+        tmp_path: Path,
+        speed_mm_s: float = SPEED_MM_S,
+        text: str = BENCH,
+        emulator: GrblEmulatorSettings | None = None,
+        auto_reset: bool = True,
+    ) -> None:
         template = tmp_path / "template.toml"
-        template.write_text(BENCH.format(port="/dev/null", speed=speed_mm_s), encoding="utf-8")
+        template.write_text(text.format(port="/dev/null", speed=speed_mm_s), encoding="utf-8")
         settings = load_profile(template).stage
-        self.emulator = GrblEmulator(grbl_emulator_settings(settings, auto_reset=True))
+        config = emulator or grbl_emulator_settings(settings, auto_reset=auto_reset)
+        self.emulator = GrblEmulator(config)
         self.emulator.start()
         self.profile = tmp_path / "rig.toml"
-        self.profile.write_text(
-            BENCH.format(port=self.emulator.port, speed=speed_mm_s), encoding="utf-8"
-        )
+        self.profile.write_text(text.format(port=self.emulator.port, speed=speed_mm_s))
         self.processes: list[subprocess.Popen[str]] = []
 
     def zcam(self, *argv: str) -> subprocess.Popen[str]:
@@ -252,7 +259,8 @@ def test_homing_survives_between_commands_only_through_serve(bench: Bench) -> No
     assert bench.stage("home").returncode == 0
     unserved = bench.stage("move", "3.0")
     assert unserved.returncode == 1  # the port reopened: the Arduino reset, homing lost
-    assert "add --home" in unserved.stderr
+    line = _one_line(unserved.stderr)
+    assert "add --home" in line and f"zcam stage {bench.profile} serve" in line
     service, lines = bench.serve()
     assert bench.stage("home").returncode == 0
     moved = bench.stage("move", "3.0", "--json")
@@ -445,3 +453,147 @@ def test_a_zaber_stage_is_served_and_stopped_through_the_service(tmp_path: Path)
         service.send_signal(signal.SIGINT)
         assert service.wait(timeout=30) == 130
         emulator.stop()
+
+
+# --- a reset controller is never driven blind (issue 22) -----------------------------------
+
+
+def _reading_mm(bench: Bench) -> float:
+    """The emulator's true MPos as the profile's reading (home 16.0 at MPos -1.0)."""
+    return bench.emulator.position_mm() + 17.0
+
+
+def test_three_moves_on_a_stock_controller_are_refused_naming_22(tmp_path: Path) -> None:
+    """Stock GRBL ($22=0) on an Arduino: every port opening resets it and MPos restarts at 0
+    wherever the carriage is. A profile that homes used to print 5.0000 three times while the
+    carriage went 9 mm further each time; now it is refused before anything moves."""
+    stock = GrblEmulatorSettings(auto_reset=True, overrides={102: 800.0})
+    bench = Bench(tmp_path, emulator=stock)
+    try:
+        for _ in range(3):
+            moved = bench.stage("move", "5.0")
+            assert moved.returncode == 1, moved.stdout
+            line = _one_line(moved.stderr)
+            assert "$22=0" in line and 'stage.homing = "cycle"' in line
+        assert bench.emulator.carriage_span_mm() == (0.0, 0.0)  # never moved
+        assert b"G1" not in bench.emulator.received
+    finally:
+        bench.close()
+
+
+def test_a_homing_by_an_earlier_command_is_not_trusted_on_a_board_that_keeps_its_state(
+    tmp_path: Path,
+) -> None:
+    """A CNC shield on a USB-serial adapter does not reset when its port opens: MPos survives,
+    but no command can tell that nothing reset it between two connections; `move` asks for
+    --home or serve, and --home gives the same carriage position every time."""
+    bench = Bench(tmp_path, auto_reset=False)
+    try:
+        assert bench.stage("home").returncode == 0
+        status = bench.stage("status", "--json")
+        report = json.loads(status.stdout)
+        assert report["needs_homing"] is True and report["reference"].startswith("none (")
+        moved = bench.stage("move", "5.0")
+        assert moved.returncode == 1
+        line = _one_line(moved.stderr)
+        assert "add --home" in line and f"zcam stage {bench.profile} serve" in line
+        assert "unlock" in line  # GRBL has $X (through the service)
+        for _ in range(3):
+            homed = bench.stage("move", "5.0", "--home", "--json")
+            assert homed.returncode == 0, homed.stderr
+            assert json.loads(homed.stdout)["reference"].startswith("homed (")
+            assert _reading_mm(bench) == pytest.approx(5.0, abs=2e-3)
+    finally:
+        bench.close()
+
+
+NO_HOMING = (
+    BENCH.replace('"$20" = 1\n', "")
+    .replace('"$22" = 1\n', "")
+    .replace('home_direction = "positive"\nhome_position_mm = 16.0\n', 'homing = "none"\n')
+)
+
+
+def test_a_stage_without_homing_says_what_its_readings_are_relative_to(tmp_path: Path) -> None:
+    """No homing switch ($22=0, homing = "none"): readings count from the carriage at the
+    controller's last reset. Every report says so; an Arduino resets as each command opens the
+    port, so a one-off `move` is refused (it would land relative to wherever the carriage is);
+    through `serve` the reference holds; `acquire` needs the profile's confirmation."""
+    bench = Bench(tmp_path, text=NO_HOMING)
+    try:
+        status = bench.stage("status", "--json")
+        report = json.loads(status.stdout)
+        assert status.returncode == 0, status.stderr
+        assert report["needs_homing"] is False and report["position_mm"] == 0.0
+        assert report["reference"].startswith("power-up (no homing: readings are relative to")
+        text = bench.stage("status").stdout
+        assert "reference: power-up (no homing" in text
+        for _ in range(2):
+            moved = bench.stage("move", "5.0")
+            assert moved.returncode == 1
+            line = _one_line(moved.stderr)
+            assert "reset as this command opened its port" in line and " serve" in line
+        assert bench.emulator.carriage_span_mm() == (0.0, 0.0)
+        acquire = bench.zcam("acquire", str(bench.profile), "--out", str(tmp_path / "run1"))
+        _, err = acquire.communicate(timeout=60)
+        assert acquire.returncode == 2
+        assert "stage.acquire_without_homing = true" in _one_line(err)
+        assert not (tmp_path / "run1").exists()
+        service, _ = bench.serve()
+        for _ in range(2):  # the same reading twice: one move, the reference held
+            moved = bench.stage("move", "5.0", "--json")
+            assert moved.returncode == 0, moved.stderr
+            assert json.loads(moved.stdout)["reference"].startswith("power-up (")
+        assert bench.emulator.carriage_mm() == pytest.approx(5.0, abs=2e-3)
+        assert bench.stage("release").returncode == 0
+        assert service.wait(timeout=30) == 0
+        confirmed = bench.profile.read_text().replace(
+            'homing = "none"\n', 'homing = "none"\nacquire_without_homing = true\n'
+        )
+        bench.profile.write_text(confirmed)
+        acquire = bench.zcam("acquire", str(bench.profile), "--out", str(tmp_path / "run2"))
+        _, err = acquire.communicate(timeout=300)
+        assert acquire.returncode == 0, err
+        assert (tmp_path / "run2" / "run.json").is_file()
+    finally:
+        bench.close()
+
+
+def test_a_brown_out_under_serve_marks_the_stage_unhomed_at_once(bench: Bench) -> None:
+    _service, lines = bench.serve()
+    assert bench.stage("home").returncode == 0
+    assert bench.stage("move", "3.0").returncode == 0
+    bench.emulator.power_cycle()  # a brown-out, or a DTR toggle on an Arduino
+    said = lines.get(timeout=30)
+    while "reset by itself" not in said:
+        said = lines.get(timeout=30)
+    assert "unhomed" in said
+    status = bench.stage("status", "--json")
+    assert status.returncode == 0, status.stderr
+    report = json.loads(status.stdout)
+    assert report["needs_homing"] is True and report["reference"].startswith("none (")
+    start = len(bench.emulator.received)
+    moved = bench.stage("move", "4.0")
+    assert moved.returncode == 1
+    assert "not homed" in _one_line(moved.stderr)
+    assert b"G1" not in bench.emulator.received[start:]
+    assert bench.stage("home").returncode == 0
+    assert bench.stage("move", "4.0").returncode == 0
+    assert _reading_mm(bench) == pytest.approx(4.0, abs=2e-3)
+
+
+def test_a_reset_under_serve_stops_the_move_that_was_running(bench: Bench) -> None:
+    bench.serve()
+    assert bench.stage("home").returncode == 0
+    mover = bench.zcam("stage", str(bench.profile), "move", "2.0")
+    assert bench.wait_state("Run") == "Run"
+    bench.emulator.power_cycle()
+    _, err = mover.communicate(timeout=60)
+    assert mover.returncode == 1
+    line = _one_line(err)
+    assert "StageDisconnected" in line and "reset mid-session" in line
+    carriage_mm = bench.emulator.carriage_mm()
+    status = bench.stage("status", "--json")
+    assert json.loads(status.stdout)["needs_homing"] is True
+    assert bench.emulator.carriage_mm() == carriage_mm  # at rest, short of the target
+    assert bench.emulator.home_switch_mm - 15.0 < carriage_mm < bench.emulator.home_switch_mm

@@ -106,7 +106,7 @@ INVOCATIONS: dict[Command, Callable[[Outputs], list[str]]] = {
     ("resolution",): lambda o: ["resolution", "--profile", "sim"],
     ("stage", "status"): lambda o: ["stage", "sim", "status"],
     ("stage", "home"): lambda o: ["stage", "sim", "home"],
-    ("stage", "move"): lambda o: ["stage", "sim", "move", "6"],
+    ("stage", "move"): lambda o: ["stage", "sim", "move", "6", "--home"],
     ("stage", "stop"): lambda o: ["stage", "sim", "stop"],
     ("stage", "unlock"): lambda o: ["stage", "sim", "unlock"],
     ("stage", "resume"): lambda o: ["stage", "sim", "resume"],

@@ -196,13 +196,23 @@ def test_real_port_without_limits_or_steps_is_refused() -> None:
         parse_profile('[stage]\nkind = "grbl"\nport = "/dev/ttyUSB0"', source="x.toml")
 
 
-def test_emulated_stage_is_homed_before_a_move_without_asking(
+def test_an_emulated_stage_that_status_calls_unhomed_refuses_to_move_without_home(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    # A fresh emulator powers up in alarm (homing enabled); the bundled sim profile moves anyway.
-    code, report, err = _run(capsys, "stage", "sim", "move", "7.5", "--json")
+    """`port = "sim"` starts a fresh emulator, which powers up unhomed, for every command:
+    `status` says so, and `move` agrees with it (it used to home without being asked)."""
+    code, report, err = _run(capsys, "stage", "sim", "status", "--json")
+    assert code == 0, err
+    assert report["state"] == "Alarm" and report["needs_homing"] is True
+    assert report["reference"].startswith("none (")
+    code, _, err = _run(capsys, "stage", "sim", "move", "7.5", "--json")
+    assert code == 1
+    assert "StageNotHomed" in err and "add --home" in err and "fresh emulator" in err
+    assert "unlock" not in err  # nothing to unlock on a fresh emulator: home it
+    code, report, err = _run(capsys, "stage", "sim", "move", "7.5", "--home", "--json")
     assert code == 0, err
     assert report["position_mm"] == pytest.approx(7.5, abs=2e-3)
+    assert report["reference"].startswith("homed (")
 
 
 # --- homing never reaches the mask -------------------------------------------------------------
@@ -468,8 +478,7 @@ def _decel_mm(rig: Rig) -> float:
 @pytest.mark.slow
 @pytest.mark.e2e
 def test_ctrl_c_during_stage_move_holds_and_stops_the_stage(rig: Rig) -> None:
-    rig.session("$H")
-    mover = _zcam("stage", rig.profile, "move", "2.0")
+    mover = _zcam("stage", rig.profile, "move", "2.0", "--home")
     assert rig.wait_state("Run") == "Run"
     time.sleep(0.3)
     done, at_hold = _stop_watch(rig)
@@ -492,8 +501,7 @@ def test_stop_from_a_separate_process_stops_a_moving_stage_within_its_decelerati
 ) -> None:
     """The process that started the move died (SIGKILL): the board keeps moving; another
     `zcam stage P stop` stops it, decelerating, with no alarm."""
-    rig.session("$H")
-    mover = _zcam("stage", rig.profile, "move", "2.0")
+    mover = _zcam("stage", rig.profile, "move", "2.0", "--home")
     assert rig.wait_state("Run") == "Run"
     mover.kill()
     mover.communicate(timeout=10)
@@ -539,18 +547,33 @@ def test_a_rig_that_cannot_home_is_told_about_unlock_and_can_move_after_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """$22=1 on a rig whose switches do not work: `move` says how to get out (it used to say only
-    "add --home"); `unlock` ($X, warned) lets it move."""
+    "add --home"): through `serve`, since a connection trusts only what it saw, `unlock` ($X,
+    warned) lets it move, unverified."""
     rig = Rig(tmp_path, speed_mm_s=10.0, time_scale=0.05)
+    service = None
     try:
         code, _, err = _run(capsys, "stage", rig.profile, "move", "14.0")
         assert code == 1  # StageNotHomed: the same exit as zcam acquire's (test_bringup.py)
-        assert "add --home" in err and f"zcam stage {rig.profile} unlock" in err
+        assert "add --home" in err and f"zcam stage {rig.profile} serve" in err
+        assert f"through it, zcam stage {rig.profile} unlock" in err
         assert rig.emulator.state() == "Alarm"
         code, report, err = _run(capsys, "stage", rig.profile, "unlock", "--json")
         assert code == 0, err
         assert "unlocked without homing" in err and report["state"] == "Idle"
+        assert "holds for this command only" in report["warning"]
+        code, _, err = _run(capsys, "stage", rig.profile, "move", "14.0")
+        assert code == 1 and "not homed" in err  # a new connection: nothing seen homed
+        service = _zcam("stage", rig.profile, "serve")
+        assert service.stdout is not None and " serving " in service.stdout.readline()
+        code, report, err = _run(capsys, "stage", rig.profile, "unlock", "--json")
+        assert code == 0, err
+        assert "holds for this command only" not in report["warning"]
         code, report, err = _run(capsys, "stage", rig.profile, "move", "14.0", "--json")
         assert code == 0, err
         assert report["position_mm"] == pytest.approx(14.0, abs=2e-3)
+        assert report["reference"].startswith("unverified (")
     finally:
+        if service is not None:
+            service.send_signal(signal.SIGINT)
+            service.communicate(timeout=30)
         rig.close()

@@ -148,12 +148,14 @@ def _move(args: argparse.Namespace) -> int:
     position_mm = profile.geometry.stage_mm(args.mm) if args.gap else args.mm
     check_move(profile, position_mm)
     with open_stage(profile) as stage:
+        from zcam.rig.devices.stage import not_homed, reset_on_open
+
         if args.home:
             stage.home()
         elif getattr(stage, "needs_homing", False):
-            from zcam.rig.devices.stage import not_homed
-
             raise not_homed(stage, profile.stage)
+        elif getattr(_driver(stage), "reset_on_connect", False) and not profile.stage.homes:
+            raise reset_on_open(stage, profile.stage)
         readback_mm = _stopping_on_interrupt(
             stage, lambda: stage.move_to(position_mm, profile.plan.settle_s)
         )
@@ -282,8 +284,14 @@ def _unlock(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     with open_stage(profile) as stage:
         _grbl_only(profile, stage, "unlock").unlock()
-        extra = {"warning": "unlocked without homing: the position is not verified"}
-        _print(_report(profile, stage, _position(stage), **extra), args.json)
+        warning = "unlocked without homing: the position is not verified"
+        if not getattr(stage, "served", False):
+            warning += (
+                f"; it holds for this command only (the next one's connection trusts no "
+                f"position it has not seen homed): unlock through zcam stage {args.profile} "
+                "serve to move"
+            )
+        _print(_report(profile, stage, _position(stage), warning=warning), args.json)
     return 0
 
 
@@ -312,8 +320,9 @@ def spelled_for(profile_arg: str, error: Exception) -> Exception:
     argument the user gave."""
     if isinstance(error, PortBusy):
         return error.with_profile(profile_arg)
-    if isinstance(error, StageError) and "zcam stage PROFILE" in error.detail:
+    if isinstance(error, StageError) and "PROFILE" in error.detail:
         detail = error.detail.replace("zcam stage PROFILE", f"zcam stage {profile_arg}")
+        detail = detail.replace("--profile PROFILE", f"--profile {profile_arg}")
         return type(error)(error.device, error.command, error.reply, detail)
     return error
 

@@ -379,6 +379,7 @@ class GrblStageDriver:
         self._after_banner = False
         self._overrides_reset = False
         self.overrides: tuple[int, ...] | None = None
+        self.reset_on_connect = False
         self._dirty = False
         self._marker = 0
         self._stop_requested = threading.Event()
@@ -416,7 +417,9 @@ class GrblStageDriver:
 
     @property
     def identified(self) -> bool:
-        """Whether the firmware, settings and startup lines have been read (and checked)."""
+        """Whether the firmware, settings and startup lines have been read (and checked).
+        `reset_on_connect` says whether the controller reset as the port opened (its banner
+        came during connect): an Arduino does, and its MPos then restarts at 0 there."""
         return self._identified
 
     def __enter__(self) -> GrblStageDriver:
@@ -470,6 +473,7 @@ class GrblStageDriver:
             )
         self.found_state = status.state
         powered_up = bool(self._banner) and not note
+        self.reset_on_connect = bool(self._banner)
         if status.state == "Alarm":
             self._alarm_lock = True
             if powered_up:
@@ -560,7 +564,8 @@ class GrblStageDriver:
                     f"moves the machine after every reset; clear it with `$N{line_number}=`",
                 )
         expected = profile.derived_controller_settings() | profile.controller_settings_by_number()
-        for number, wanted in sorted(expected.items()):
+        # $22 first: on a controller that cannot home, the homing settings say nothing
+        for number, wanted in sorted(expected.items(), key=lambda item: (item[0] != 22, item)):
             have = s.get(number)
             if have is None:
                 raise StageRejected(self.name, "$$", "", f"controller does not report ${number}")

@@ -99,14 +99,16 @@ def not_homed(stage: object, settings: StageSettings) -> StageNotHomed:
     fresh emulator per command for `port = "sim"`, and the device's own reference on a Zaber
     (which has no `unlock`)."""
     served = bool(getattr(stage, "served", False))
-    if settings.kind == "zaber":
+    if settings.is_sim:
+        why = 'port = "sim" starts a fresh emulator for every command, which powers up unhomed'
+        keep = (
+            f"to keep one homed controller between commands, run zcam sim serve {settings.kind} "
+            "--profile PROFILE and put the pty it prints in stage.port"
+        )
+        last_resort = ""
+    elif settings.kind == "zaber":
         why = "the device reports WR: no reference position since it powered up"
         keep = "zcam stage PROFILE home once: a Zaber keeps its reference between commands"
-        last_resort = ""
-    elif settings.is_sim:
-        why = 'port = "sim" starts a fresh emulator for every command, which powers up unhomed'
-        keep = "to keep one controller homed between commands, serve an emulator with zcam sim "
-        keep += "serve grbl and zcam stage PROFILE serve"
         last_resort = ""
     elif served:
         why = "its controller reset or alarmed since the service homed it, or it was never homed"
@@ -122,10 +124,33 @@ def not_homed(stage: object, settings: StageSettings) -> StageNotHomed:
             "start zcam stage PROFILE serve (in a terminal of its own) and home through it, so "
             "that the homing survives between commands"
         )
-        last_resort = "; zcam stage PROFILE unlock if it cannot home: its position is unverified"
+        last_resort = (
+            " (through it, zcam stage PROFILE unlock if the stage cannot home: its position is "
+            "then unverified)"
+        )
     name = str(getattr(stage, "name", stage))
     return StageNotHomed(
         name, "move", detail=f"the stage is not homed ({why}); add --home, or {keep}{last_resort}"
+    )
+
+
+def reset_on_open(stage: object, settings: StageSettings) -> StageNotHomed:
+    """The refusal of a `zcam stage … move` on a stage without homing whose controller reset
+    as this command opened its port (an Arduino's GRBL does): its readings now count from
+    wherever the carriage is, not from where an earlier command left it, so a move given as a
+    reading would land relative to an unknown point."""
+    where = (
+        'port = "sim" starts a fresh emulator for every command'
+        if settings.is_sim
+        else "an Arduino's GRBL resets whenever its port opens"
+    )
+    return StageNotHomed(
+        str(getattr(stage, "name", stage)),
+        "move",
+        detail=f'stage.homing = "none" and the controller reset as this command opened its port '
+        f"({where}): its readings now count from wherever the carriage is, not from where an "
+        "earlier command left it; move through zcam stage PROFILE serve, which keeps one "
+        "reference (the carriage when it connected) while it runs",
     )
 
 
