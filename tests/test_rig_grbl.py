@@ -86,6 +86,7 @@ class Session:
     """An earlier program on the same port (pyserial), which leaves the controller as it is."""
 
     def __init__(self, emulator: GrblEmulator) -> None:
+        self.emulator = emulator
         self.port = serial.Serial(emulator.port, 115200, timeout=2.0)
         if emulator.config.auto_reset:  # the board resets as the port opens: wait for it
             self.port.read_until(b"unlock]\r\n" if emulator.setting(22) else b"help]\r\n")
@@ -101,7 +102,7 @@ class Session:
 
     def close(self) -> None:
         self.port.close()
-        time.sleep(0.05)  # let the emulator see the port closed
+        _wait_for(lambda: not self.emulator.connected)  # the emulator saw the port closed
 
 
 def _wait_for(condition: Callable[[], bool], timeout_s: float = 5.0) -> None:
@@ -206,8 +207,9 @@ def test_a_feed_hold_left_by_an_earlier_session(way_out: str) -> None:
         before = Session(emulator)
         before.command("$H")
         before.command("G53 G1 Z-10 F60")
-        time.sleep(0.05)
-        before.port.write(b"!")
+        _wait_for(lambda: emulator.position_mm() < -1.0)  # under way from home (MPos -1)
+        before.port.write(b"!?")  # the report right after `!` shows the state before it
+        assert before.port.readline().startswith(b"<Run")
         before.close()
         with GrblStageDriver(slow, port=emulator.port) as stage:
             assert stage.found_state == "Hold"
@@ -283,8 +285,7 @@ def test_stop_waits_for_the_hold_to_complete_before_flushing() -> None:
 
         mover = threading.Thread(target=move)
         mover.start()
-        _wait_for(lambda: emulator.state() == "Run")
-        time.sleep(0.05)
+        _wait_for(lambda: emulator.position_mm() < -1.05)  # under way, 12.95 mm to go
         stage.stop()
         mover.join(timeout=5.0)
         assert errors and "interrupted by stop()" in str(errors[0])

@@ -26,7 +26,7 @@ import pytest
 from zcam.config.stage import ZaberStage
 from zcam.rig.devices.zaber import ZaberReply, ZaberReplyError, ZaberStageDriver, parse_reply
 from zcam.rig.errors import StageAlarm, StageDisconnected, StageError, StageRejected, StageTimeout
-from zcam.sim.faults import Faults
+from zcam.sim.faults import Faults, FaultState
 from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 
 INSTANT = 1e-6
@@ -350,3 +350,43 @@ def test_checksum_is_verified() -> None:
 def test_malformed_replies_are_refused(line: str) -> None:
     with pytest.raises(ZaberReplyError):
         parse_reply(line)
+
+
+# --- what a reading is relative to (issue 22) -----------------------------------------------
+
+
+def test_the_reference_is_the_devices_own_and_survives_a_new_connection() -> None:
+    """A Zaber does not reset when its port opens and keeps its reference (no WR) until it
+    loses power: a second connection trusts a homing done by the first."""
+    with _emulator() as emulator:
+        stage = ZaberStageDriver(SETTINGS, port=emulator.port)
+        stage.connect()
+        assert stage.reference == "none" and stage.needs_homing
+        stage.home()
+        assert stage.reference == "homed"
+        stage.close()
+        with ZaberStageDriver(SETTINGS, port=emulator.port) as again:
+            assert again.reference == "homed" and not again.needs_homing
+            assert again.move_to(5.0) == pytest.approx(5.0, abs=MICROSTEP_MM)
+    allowed = SETTINGS.model_copy(update={"allow_unhomed": True})
+    with _emulator() as emulator, ZaberStageDriver(allowed, port=emulator.port) as stage:
+        assert stage.reference == "power-up"  # WR, and moves allowed by the profile
+
+
+def test_a_reset_shown_on_a_motion_command_stops_the_axis_at_once() -> None:
+    """The device power-cycles just before the second move's `move abs` arrives and runs it
+    without a reference (from its new zero): the WR on its reply stops the axis."""
+    with _emulator(time_scale=0.05) as emulator:
+        stage = _homed(emulator)
+        stage.move_to(5.0)
+        move_abs = len(command_lines(emulator)) + 2  # after the next move's `get pos`
+        emulator._fault = FaultState(Faults(reset_before=move_abs))  # polls vary: aim it now
+        with pytest.raises(StageDisconnected, match="the axis was stopped at once"):
+            stage.move_to(12.0)
+        assert command_lines(emulator)[move_abs - 1].startswith("/1 1 move abs")
+        assert command_lines(emulator)[move_abs] == "/1 1 stop"
+        while emulator.moving():  # the stop decelerates the axis to rest
+            pass
+        assert 5.0 < emulator.carriage_mm() < 5.0 + 12.0  # short of where it was running to
+        assert stage.needs_homing and stage.reference == "none"
+        stage.close()

@@ -100,6 +100,27 @@ def homed():
         link.close()
 
 
+def _wait_closed(emulator: GrblEmulator, timeout_s: float = 10.0) -> None:
+    """Until the emulator has seen its client close the port (an event, waited for)."""
+    deadline = time.monotonic() + timeout_s
+    while emulator.connected:
+        assert time.monotonic() < deadline, "the emulator never saw the port closed"
+        time.sleep(0.002)
+
+
+def _unplugged(emulator, created_ns: int, timeout_s: float = 10.0) -> bool:
+    """Whether the emulator closed its pty (an event, waited for): the serving thread has let
+    go of the client, and the node is gone or is a new one (another program on the machine may
+    have been given the same number since)."""
+    deadline = time.monotonic() + timeout_s
+    while emulator.connected and time.monotonic() < deadline:
+        time.sleep(0.005)
+    try:
+        return not emulator.connected and os.stat(emulator.port).st_ctime_ns != created_ns
+    except FileNotFoundError:
+        return not emulator.connected
+
+
 def _wait_state(link: Link, state: bytes, timeout_s: float = 2.0) -> re.Match:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -178,7 +199,7 @@ def test_opening_the_port_resets_the_board_with_auto_reset():
         assert link.command("G0 Z-2") == [b"ok\r\n"]
         assert link.command("G4 P0") == [b"ok\r\n"]
         link.close()
-        time.sleep(0.05)  # the pty shows the port closed (EIO) only while no client holds it
+        _wait_closed(emulator)  # the pty shows the port closed (EIO) only while none holds it
         link = Link(emulator)  # auto-reset: the banner again, the position lost
         assert link.greeting == BANNER
         assert link.z() == 0.0
@@ -302,9 +323,10 @@ def test_spindle_and_coolant_changes_hold_their_ok_until_motion_ends(grbl):
 
 
 def test_hold_report_sequence_old_state_then_decelerating_then_held(homed):
-    homed.command("$112=120")
+    homed.command("$112=30")  # 0.5 mm/s: 28 s of motion, 0.56 s of wall time
     homed.command("G0 Z-15")
-    time.sleep(0.3 * move_duration_s(14.0, 2.0, 50.0) * SCALE)
+    while homed.z() > -2.0:  # under way, 13 mm to go
+        pass
     homed.port.write(b"!?")
     assert STATUS.fullmatch(homed.line()).group(1) == b"Run"  # one report from before the hold
     assert _wait_state(homed, b"Hold:0").group(1) == b"Hold:0"
@@ -348,9 +370,8 @@ def test_feed_hold_on_an_idle_machine_holds_at_once(grbl):
 
 
 def test_soft_reset_while_moving_raises_alarm_3(homed):
-    homed.command("$112=60")
+    homed.command("$112=6")  # 0.1 mm/s: 140 s of motion, 2.8 s of wall time
     homed.command("G0 Z-15")
-    time.sleep(0.02)
     homed.port.write(b"\x18")
     assert homed.port.read_until(UNLOCK) == b"ALARM:3\r\n" + BANNER + UNLOCK
     assert homed.status().group(1) == b"Alarm"
@@ -364,10 +385,9 @@ def test_reset_with_a_line_pending_answers_ok_and_alarm_3_in_either_order(order,
     with _emulator(overrides=BENCH, reset_reply_order=order) as emulator:
         link = Link(emulator)
         link.command("$H")
-        link.command("$112=60")
+        link.command("$112=6")  # 140 s of motion, 2.8 s of wall time
         link.port.write(b"G0 Z-15\nG4 P0\n")
         assert link.line() == b"ok\r\n"  # the move is queued; the dwell waits for it
-        time.sleep(0.02)
         link.port.write(b"\x18")
         assert [link.line(), link.line()] == expected
         assert link.port.read_until(UNLOCK) == BANNER + UNLOCK
@@ -621,10 +641,10 @@ def test_fault_spontaneous_reset_loses_the_position():
 def test_fault_disconnect_closes_the_pty():
     with _emulator(faults=Faults(disconnect_after=2)) as emulator:
         link = Link(emulator)
+        created_ns = os.stat(emulator.port).st_ctime_ns
         assert link.command("G21") == [b"ok\r\n"]
         assert link.command("G90") == [b"ok\r\n"]
-        time.sleep(0.3)
-        assert not os.path.exists(emulator.port)
+        assert _unplugged(emulator, created_ns)
         with pytest.raises(serial.SerialException):
             link.port.write(b"G21\n")
             link.port.read(1)
@@ -636,12 +656,10 @@ def test_fault_disconnect_cuts_the_board_mid_move_and_replug_powers_it_up():
     settings = GrblEmulatorSettings(time_scale=1.0)
     with GrblEmulator(settings, Faults(disconnect_after=1)) as emulator:
         link = Link(emulator)
+        created_ns = os.stat(emulator.port).st_ctime_ns
         assert link.command("G0 Z-10") == [b"ok\r\n"]
         link.port.write(b"G0 Z0\n?")
-        deadline = time.monotonic() + 2.0
-        while os.path.exists(emulator.port) and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert not os.path.exists(emulator.port)
+        assert _unplugged(emulator, created_ns)
         assert emulator.sent == BANNER + b"ok\r\n"  # no ok for G0 Z0, no status report
         with pytest.raises(serial.SerialException):
             link.port.read(1)
@@ -783,7 +801,7 @@ def test_make_emulator_without_auto_reset_keeps_the_position_across_connections(
         assert link.command("G0 Z-2") == [b"ok\r\n"]
         assert link.command("G4 P0") == [b"ok\r\n"]
         link.close()
-        time.sleep(0.05)  # the pty shows the port closed (EIO) only while no client holds it
+        _wait_closed(emulator)  # the pty shows the port closed (EIO) only while none holds it
         link = Link(emulator, greet=False)
         assert link.z() == -2.0
         link.close()

@@ -127,6 +127,15 @@ def _serve(controller: str) -> tuple[subprocess.Popen, str]:
     return process, process.stdout.readline().strip()
 
 
+def _gone(port_path: str, created_ns: int) -> bool:
+    """The pty is closed: its node is gone, or is a new one (another program on the machine
+    may have been given the same number since)."""
+    try:
+        return os.stat(port_path).st_ctime_ns != created_ns
+    except FileNotFoundError:
+        return True
+
+
 @pytest.mark.parametrize(
     "controller, request_bytes, expected",
     [("grbl", b"$I\n", b"[VER:1.1h.20190830:]\r\n"), ("zaber", b"/1 get pos\n", b"@01 0 OK")],
@@ -136,7 +145,7 @@ def test_sim_serve_prints_the_port_serves_it_and_exits_130_on_sigint(
 ):
     process, port_path = _serve(controller)
     try:
-        assert os.path.exists(port_path)
+        created_ns = os.stat(port_path).st_ctime_ns
         with serial.Serial(port_path, 115200, timeout=2) as port:
             if controller == "grbl":
                 assert b"Grbl 1.1h" in port.read_until(b"help]\r\n")
@@ -144,7 +153,7 @@ def test_sim_serve_prints_the_port_serves_it_and_exits_130_on_sigint(
             assert port.readline().startswith(expected)
         process.send_signal(signal.SIGINT)
         assert process.wait(timeout=10) == 130
-        assert not os.path.exists(port_path)
+        assert _gone(port_path, created_ns)
     finally:
         if process.poll() is None:
             process.kill()
@@ -305,3 +314,82 @@ def test_sim_serve_names_the_bad_fault_before_serving(spec, message, capsys):
     assert zcam.rig.cli.main(["sim", "serve", "zaber", "--faults", spec]) == 2
     out, err = capsys.readouterr()
     assert out == "" and len(err.strip().splitlines()) == 1 and message in err, err
+
+
+_PROFILE_STAGE = """
+[geometry]
+gap_at_stage_zero_mm = 0.0
+
+[stage]
+kind = "grbl"
+port = "FILL IN: the pty zcam sim serve prints"
+steps_per_mm = 500.0
+soft_limits_mm = [4.0, 11.0]
+home_direction = "positive"
+home_position_mm = 12.0
+max_speed_mm_s = 2.0
+
+[stage.controller_settings]
+"$24" = 120.0
+"""
+
+
+@pytest.mark.e2e
+def test_sim_serve_profile_starts_the_controller_the_profile_describes(tmp_path):
+    """--profile: the stage block's controller (homing on, its steps and rates), its port not
+    read; --no-auto-reset: a board that keeps its state when the port is opened again."""
+    profile = tmp_path / "rig.toml"
+    profile.write_text(_PROFILE_STAGE, encoding="utf-8")
+    process = _serve_with("grbl", "--profile", str(profile), "--no-auto-reset")
+    try:
+        assert process.stdout is not None
+        port_path = process.stdout.readline().strip()
+        with serial.Serial(port_path, 115200, timeout=2) as port:
+            port.write(b"$$\n")
+            settings = port.read_until(b"ok\r\n")
+            for line in (b"$22=1", b"$102=500.000", b"$112=120.000", b"$24=120.000"):
+                assert line + b"\r\n" in settings, line
+            port.write(b"$X\n")  # homing is on: it powered up locked
+            assert port.read_until(b"ok\r\n") == b"[MSG:Caution: Unlocked]\r\nok\r\n"
+            port.write(b"G0 Z-2\nG4 P0\n")
+            assert port.read_until(b"ok\r\nok\r\n") == b"ok\r\nok\r\n"
+        with serial.Serial(port_path, 115200, timeout=2) as port:  # opened again: no reset
+            port.write(b"?")
+            assert port.readline().startswith(b"<Idle|MPos:0.000,0.000,-2.000|")
+        _stop(process)
+    finally:
+        if process.poll() is None:
+            process.kill()
+
+
+@pytest.mark.e2e
+def test_sim_serve_sigusr1_browns_the_board_out():
+    process = _serve_with("grbl", "--no-auto-reset")
+    try:
+        assert process.stdout is not None
+        port_path = process.stdout.readline().strip()
+        with serial.Serial(port_path, 115200, timeout=2) as port:
+            port.write(b"G0 Z-1\nG4 P0\n")
+            assert port.read_until(b"ok\r\nok\r\n").endswith(b"ok\r\nok\r\n")
+            process.send_signal(signal.SIGUSR1)
+            assert port.read_until(b"help]\r\n").endswith(b"Grbl 1.1h ['$' for help]\r\n")
+            port.write(b"?")
+            assert port.readline().startswith(b"<Idle|MPos:0.000,0.000,0.000|")
+        _stop(process)
+    finally:
+        if process.poll() is None:
+            process.kill()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["zaber", "--no-auto-reset"], "--no-auto-reset: a Zaber device does not reset"),
+        (["zaber", "--profile", "sim"], "--profile: sim describes a grbl stage, not zaber"),
+        (["grbl", "--profile", "bench-zaber"], "stage.microsteps_per_mm: fill in this bench"),
+    ],
+)
+def test_sim_serve_refuses_options_that_do_not_fit_before_serving(argv, message, capsys):
+    assert zcam.rig.cli.main(["sim", "serve", *argv]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.strip().splitlines()) >= 1 and message in err, err

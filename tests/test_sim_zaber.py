@@ -63,6 +63,19 @@ def _emulator(**settings) -> ZaberEmulator:
     return ZaberEmulator(ZaberEmulatorSettings(time_scale=SCALE, **settings), faults)
 
 
+def _unplugged(emulator, created_ns: int, timeout_s: float = 10.0) -> bool:
+    """Whether the emulator closed its pty (an event, waited for): the serving thread has let
+    go of the client, and the node is gone or is a new one (another program on the machine may
+    have been given the same number since)."""
+    deadline = time.monotonic() + timeout_s
+    while emulator.connected and time.monotonic() < deadline:
+        time.sleep(0.005)
+    try:
+        return not emulator.connected and os.stat(emulator.port).st_ctime_ns != created_ns
+    except FileNotFoundError:
+        return not emulator.connected
+
+
 @pytest.fixture
 def zaber():
     with _emulator() as emulator:
@@ -342,9 +355,9 @@ def test_fault_reset_loses_position_and_sets_wr():
 def test_fault_disconnect_closes_the_pty():
     with _emulator(faults=Faults(disconnect_after=1)) as emulator:
         link = Link(emulator)
+        created_ns = os.stat(emulator.port).st_ctime_ns
         assert link.ask("/1 get pos")[2] == b"OK"
-        time.sleep(0.3)
-        assert not os.path.exists(emulator.port)
+        assert _unplugged(emulator, created_ns)
         with pytest.raises(serial.SerialException):
             link.port.write(b"/1 get pos\n")
             link.port.read(1)

@@ -381,8 +381,10 @@ class Rig:
                     assert chunk, f"no reply to {line!r}"
                     reply += chunk
             port.write(realtime)
-            time.sleep(0.05)
-        time.sleep(0.05)
+            while not self.emulator.received.endswith(realtime):  # taken before the close
+                time.sleep(0.002)
+        while self.emulator.connected:  # the emulator saw the port closed
+            time.sleep(0.002)
 
     def wait_state(self, *states: str, timeout_s: float = 10.0) -> str:
         deadline = time.monotonic() + timeout_s

@@ -181,6 +181,10 @@ def _stop(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {"stage": port, "stopped_through": owner.describe()}
     if found := state.get("found_state"):
         report["state"] = found
+    if reference := state.get("reference"):
+        from zcam.rig.devices.stage import describe_reference
+
+        report["reference"] = describe_reference(reference)
     position_mm = reply.get("result", {}).get("position_mm")
     if position_mm is not None:
         report["position_mm"] = float(position_mm)

@@ -9,7 +9,9 @@ threads) through which other commands reach it. Two kinds of owner:
 - the port-owning service (`zcam stage P serve`, `service=True`) takes every Stage request, so
   that `zcam stage P status|home|move|stop|unlock|resume` and `zcam acquire P` in other
   terminals all work through the one open port: homing survives between commands even on a
-  controller that resets whenever its port opens (an Arduino's GRBL).
+  controller that resets whenever its port opens (an Arduino's GRBL). Between requests it lets
+  the driver read what the controller sends unasked (`watch`), so a reset (a brown-out, a DTR
+  toggle) unhomes the stage at once, not at the next request.
 
 Protocol: one JSON object per line each way. A request is `{"op": NAME, "args": [...],
 "from": COMMAND LINE}`; a reply is `{"ok": true, "result": …, "state": {…}}` or `{"ok": false,
