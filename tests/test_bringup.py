@@ -311,10 +311,14 @@ def test_soft_limits_are_refused_in_the_client_and_in_the_service(bench: Bench) 
     try:
         with pytest.raises(StageLimit, match="outside the soft limits"):
             proxy.move_to(15.5)
-        n_requests = lines.qsize()
         with pytest.raises(StageLimit, match="outside the soft limits"):
             proxy._call("move_to", 15.5, 0.0)  # past the client's check: the service's own
-        assert lines.qsize() == n_requests + 1  # the service saw only the second one
+        said = [lines.get(timeout=30)]
+        while " move_to 15.5 " not in said[-1]:  # the service's line for the second one
+            said.append(lines.get(timeout=30))
+        while not lines.empty():
+            said.append(lines.get_nowait())
+        assert sum(" move_to " in line for line in said) == 1  # the first never reached it
     finally:
         proxy.close()
     assert b"G1" not in bench.emulator.received[start:]
@@ -468,7 +472,8 @@ def test_three_moves_on_a_stock_controller_are_refused_naming_22(tmp_path: Path)
     wherever the carriage is. A profile that homes used to print 5.0000 three times while the
     carriage went 9 mm further each time; now it is refused before anything moves."""
     stock = GrblEmulatorSettings(auto_reset=True, overrides={102: 800.0})
-    bench = Bench(tmp_path, emulator=stock)
+    settings_block = BENCH[BENCH.index("[stage.controller_settings]") : BENCH.index("[camera]")]
+    bench = Bench(tmp_path, text=BENCH.replace(settings_block, ""), emulator=stock)
     try:
         for _ in range(3):
             moved = bench.stage("move", "5.0")

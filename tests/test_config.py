@@ -153,6 +153,7 @@ EXAMPLES: dict[str, dict[str, Any]] = {
         "stall_on_move": 3,
         "reset_at": 4,
         "disconnect_after": 5,
+        "reset_before": 6,
     },
     "Profile": {"sim": {}},
 }

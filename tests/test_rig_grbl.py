@@ -786,3 +786,17 @@ def test_work_position_reports_wait_for_the_work_offset() -> None:
             assert stage.position() == pytest.approx(16.0, abs=1e-3)
             assert stage.move_to(5.0) == pytest.approx(5.0, abs=2e-3)
             assert emulator.position_mm() == pytest.approx(5.0 - OFFSET_MM)
+
+
+def test_an_alarm_lock_message_without_its_banner_shows_a_reset() -> None:
+    """The banner of a reset can be lost to line noise; the `[MSG:'$H'|'$X' to unlock]` that
+    follows it still shows the reset (sent here by itself, as the emulator's output)."""
+    with _emulator() as emulator:
+        stage = _homed(emulator)
+        assert stage.notice_unasked() is False
+        with emulator._lock:  # the emulator's own output path, unasked
+            emulator._push("[MSG:'$H'|'$X' to unlock]")
+        _wait_for(lambda: emulator.sent.endswith(b"to unlock]\r\n"))
+        assert stage.notice_unasked() is True
+        assert stage.needs_homing and stage.reference == "none"
+        stage.close()

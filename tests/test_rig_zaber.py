@@ -390,3 +390,19 @@ def test_a_reset_shown_on_a_motion_command_stops_the_axis_at_once() -> None:
         assert 5.0 < emulator.carriage_mm() < 5.0 + 12.0  # short of where it was running to
         assert stage.needs_homing and stage.reference == "none"
         stage.close()
+
+
+def test_a_move_still_busy_past_its_deadline_is_stopped_and_says_so() -> None:
+    """A device four times slower than its settings say (time scale 4): the poll deadline
+    passes mid-move, and the axis is stopped, decelerating, instead of left running."""
+    with _emulator(time_scale=4.0, max_speed_mm_s=5.0, accel_mm_s2=50.0) as emulator:
+        slow = SETTINGS.model_copy(update={"allow_unhomed": True, "timeout_margin_s": 1.0})
+        stage = ZaberStageDriver(slow, port=emulator.port)
+        stage.connect()
+        with pytest.raises(StageTimeout, match=r"still BUSY after .* s; stopped it \(stop\) at"):
+            stage.move_to(10.0)  # 2.1 s of motion, 8.4 s of wall time
+        assert not emulator.moving() and "/1 1 stop" in command_lines(emulator)
+        stopped_mm = emulator.position_mm()
+        assert 0.0 < stopped_mm < 10.0
+        assert stage.position() == pytest.approx(stopped_mm, abs=MICROSTEP_MM)
+        stage.close()

@@ -379,7 +379,7 @@ class GrblStageDriver:
         self._after_banner = False
         self._overrides_reset = False
         self.overrides: tuple[int, ...] | None = None
-        self.reset_on_connect = False
+        self.reset_on_connect = False  # its banner came during connect (an Arduino's does)
         self._dirty = False
         self._marker = 0
         self._stop_requested = threading.Event()
@@ -417,9 +417,7 @@ class GrblStageDriver:
 
     @property
     def identified(self) -> bool:
-        """Whether the firmware, settings and startup lines have been read (and checked).
-        `reset_on_connect` says whether the controller reset as the port opened (its banner
-        came during connect): an Arduino does, and its MPos then restarts at 0 there."""
+        """Whether the firmware, settings and startup lines have been read (and checked)."""
         return self._identified
 
     def __enter__(self) -> GrblStageDriver:

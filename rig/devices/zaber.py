@@ -36,7 +36,8 @@ when its port opens), so a stage homed by an earlier command stays homed (`refer
 `WR` appearing after the stage was homed means the device reset and lost its position: moves
 are refused until `home()`, and when the reply that shows it answers a motion command (which a
 device without its reference still runs) the axis is stopped at once. A fault flag (`F…`)
-during motion is an alarm.
+during motion is an alarm. A move or homing still BUSY past its deadline is stopped
+(decelerating) before the timeout is raised, and the error says where it came to rest.
 """
 
 from __future__ import annotations
@@ -395,10 +396,20 @@ class ZaberStageDriver:
             if not reply.busy:
                 return position_mm
             if time.monotonic() > deadline:
-                raise StageTimeout(
-                    self.name, command, reply.line, f"still BUSY after {timeout_s:.2f} s"
-                )
+                detail = f"still BUSY after {timeout_s:.2f} s"
+                if not stopping:
+                    detail += self._stop_after_timeout()
+                raise StageTimeout(self.name, command, reply.line, detail)
             time.sleep(self.settings.poll_interval_s)
+
+    def _stop_after_timeout(self) -> str:
+        """Stop an axis still moving past its deadline (decelerating); what happened, to add
+        to the timeout's message."""
+        try:
+            self._halt("stop")
+            return f"; stopped it (stop) at reading {self.position():.4f} mm"
+        except StageError as exc:
+            return f"; stopping it failed: {exc}"
 
     def _check_flags(self, command: str, reply: ZaberReply) -> None:
         flag = reply.warning
