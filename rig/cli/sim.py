@@ -23,7 +23,7 @@ import argparse
 import signal
 import sys
 import threading
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from zcam.config.errors import InputError
 from zcam.rig.errors import ExitCode
@@ -60,7 +60,7 @@ def profile_stage(name_or_path: str) -> StageSettings:
     stage = data.get("stage", {})
     if not isinstance(stage, dict):
         raise InputError(f"--profile: {path.name}: stage: expected a [stage] table")
-    subset = {key: data[key] for key in ("geometry", "plan") if key in data}
+    subset: dict[str, Any] = {key: data[key] for key in ("geometry", "plan") if key in data}
     subset["stage"] = stage | {"port": "sim"}
     return validate_profile(subset, source=path.name, base_dir=path.parent).stage
 
