@@ -602,3 +602,41 @@ def test_a_reset_under_serve_stops_the_move_that_was_running(bench: Bench) -> No
     assert json.loads(status.stdout)["needs_homing"] is True
     assert bench.emulator.carriage_mm() == carriage_mm  # at rest, short of the target
     assert bench.emulator.home_switch_mm - 15.0 < carriage_mm < bench.emulator.home_switch_mm
+
+
+def test_a_zaber_that_is_not_homed_is_told_to_home_never_to_unlock(tmp_path: Path) -> None:
+    """A Zaber has no `unlock`; it keeps its reference between connections, so a `home` in one
+    command holds for the next one, without `serve`."""
+    template = tmp_path / "zaber-template.toml"
+    template.write_text(ZABER.format(port="/dev/null"), encoding="utf-8")
+    settings = load_profile(template).stage
+    emulator = ZaberEmulator(
+        ZaberEmulatorSettings(
+            microstep_mm=1 / 20997.375,
+            max_speed_mm_s=settings.max_speed_mm_s,
+            accel_mm_s2=settings.accel_mm_s2,
+            power_on_carriage_mm=4.0,
+            time_scale=0.1,
+        )
+    )
+    emulator.start()
+    profile = tmp_path / "zaber.toml"
+    profile.write_text(ZABER.format(port=emulator.port), encoding="utf-8")
+
+    def stage(*argv: str) -> subprocess.CompletedProcess[str]:
+        command = [sys.executable, "-m", "zcam", "stage", str(profile), *argv]
+        return subprocess.run(command, capture_output=True, text=True, timeout=60)
+
+    try:
+        moved = stage("move", "3.0")
+        assert moved.returncode == 1
+        line = _one_line(moved.stderr)
+        assert "WR" in line and "add --home" in line and "keeps its reference" in line
+        assert "unlock" not in line
+        assert stage("home").returncode == 0
+        moved = stage("move", "3.0", "--json")
+        assert moved.returncode == 0, moved.stderr
+        assert json.loads(moved.stdout)["reference"].startswith("homed (")
+        assert emulator.position_mm() == pytest.approx(3.0, abs=1e-3)
+    finally:
+        emulator.stop()

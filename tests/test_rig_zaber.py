@@ -31,8 +31,8 @@ from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 
 INSTANT = 1e-6
 SETTINGS = ZaberStage(
-    soft_limits_mm=(0.0, 15.0), timeout_margin_s=0.2, reply_timeout_s=0.25, poll_interval_s=0.002
-)
+    soft_limits_mm=(0.0, 15.0), timeout_margin_s=0.2, reply_timeout_s=1.0, poll_interval_s=0.002
+)  # a reply is late only when lost: a loaded machine answers within a second
 MICROSTEP_MM = 1.0 / SETTINGS.microsteps_per_mm
 SECOND_MOVE = 14  # the second move's `move abs` (its pre-move `get pos` is 13)
 

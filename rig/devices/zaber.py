@@ -249,14 +249,15 @@ class ZaberStageDriver:
         self.homed = NOT_HOMED not in self.warnings
         self._read_motion_settings()
         if not self.homed:
-            log.warning("%s: stage not homed (WR); home() before absolute moves", self.name)
+            log.debug("%s: stage not homed (WR); home() before absolute moves", self.name)
 
     def _read_warnings(self) -> None:
         reply = self._request("warnings")
         _count, *flags = reply.values or ["0"]
         self.warnings = frozenset(flags)
-        for flag in sorted(self.warnings):
-            log.warning("%s: warning %s (%s)", self.name, flag, warning_message(flag))
+        for flag in sorted(self.warnings):  # WR is said by `reference` and the refusals
+            level = logging.DEBUG if flag == NOT_HOMED else logging.WARNING
+            log.log(level, "%s: warning %s (%s)", self.name, flag, warning_message(flag))
 
     def _read_motion_settings(self) -> None:
         steps = self.settings.microsteps_per_mm
