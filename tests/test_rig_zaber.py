@@ -26,13 +26,13 @@ import pytest
 from zcam.config.stage import ZaberStage
 from zcam.rig.devices.zaber import ZaberReply, ZaberReplyError, ZaberStageDriver, parse_reply
 from zcam.rig.errors import StageAlarm, StageDisconnected, StageError, StageRejected, StageTimeout
-from zcam.sim.faults import Faults
+from zcam.sim.faults import Faults, FaultState
 from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 
 INSTANT = 1e-6
 SETTINGS = ZaberStage(
-    soft_limits_mm=(0.0, 15.0), timeout_margin_s=0.2, reply_timeout_s=0.25, poll_interval_s=0.002
-)
+    soft_limits_mm=(0.0, 15.0), timeout_margin_s=0.2, reply_timeout_s=1.0, poll_interval_s=0.002
+)  # a reply is late only when lost: a loaded machine answers within a second
 MICROSTEP_MM = 1.0 / SETTINGS.microsteps_per_mm
 SECOND_MOVE = 14  # the second move's `move abs` (its pre-move `get pos` is 13)
 
@@ -350,3 +350,59 @@ def test_checksum_is_verified() -> None:
 def test_malformed_replies_are_refused(line: str) -> None:
     with pytest.raises(ZaberReplyError):
         parse_reply(line)
+
+
+# --- what a reading is relative to (issue 22) -----------------------------------------------
+
+
+def test_the_reference_is_the_devices_own_and_survives_a_new_connection() -> None:
+    """A Zaber does not reset when its port opens and keeps its reference (no WR) until it
+    loses power: a second connection trusts a homing done by the first."""
+    with _emulator() as emulator:
+        stage = ZaberStageDriver(SETTINGS, port=emulator.port)
+        stage.connect()
+        assert stage.reference == "none" and stage.needs_homing
+        stage.home()
+        assert stage.reference == "homed"
+        stage.close()
+        with ZaberStageDriver(SETTINGS, port=emulator.port) as again:
+            assert again.reference == "homed" and not again.needs_homing
+            assert again.move_to(5.0) == pytest.approx(5.0, abs=MICROSTEP_MM)
+    allowed = SETTINGS.model_copy(update={"allow_unhomed": True})
+    with _emulator() as emulator, ZaberStageDriver(allowed, port=emulator.port) as stage:
+        assert stage.reference == "power-up"  # WR, and moves allowed by the profile
+
+
+def test_a_reset_shown_on_a_motion_command_stops_the_axis_at_once() -> None:
+    """The device power-cycles just before the second move's `move abs` arrives and runs it
+    without a reference (from its new zero): the WR on its reply stops the axis."""
+    with _emulator(time_scale=0.05) as emulator:
+        stage = _homed(emulator)
+        stage.move_to(5.0)
+        move_abs = len(command_lines(emulator)) + 2  # after the next move's `get pos`
+        emulator._fault = FaultState(Faults(reset_before=move_abs))  # polls vary: aim it now
+        with pytest.raises(StageDisconnected, match="the axis was stopped at once"):
+            stage.move_to(12.0)
+        assert command_lines(emulator)[move_abs - 1].startswith("/1 1 move abs")
+        assert command_lines(emulator)[move_abs] == "/1 1 stop"
+        while emulator.moving():  # the stop decelerates the axis to rest
+            pass
+        assert 5.0 < emulator.carriage_mm() < 5.0 + 12.0  # short of where it was running to
+        assert stage.needs_homing and stage.reference == "none"
+        stage.close()
+
+
+def test_a_move_still_busy_past_its_deadline_is_stopped_and_says_so() -> None:
+    """A device four times slower than its settings say (time scale 4): the poll deadline
+    passes mid-move, and the axis is stopped, decelerating, instead of left running."""
+    with _emulator(time_scale=4.0, max_speed_mm_s=5.0, accel_mm_s2=50.0) as emulator:
+        slow = SETTINGS.model_copy(update={"allow_unhomed": True, "timeout_margin_s": 1.0})
+        stage = ZaberStageDriver(slow, port=emulator.port)
+        stage.connect()
+        with pytest.raises(StageTimeout, match=r"still BUSY after .* s; stopped it \(stop\) at"):
+            stage.move_to(10.0)  # 2.1 s of motion, 8.4 s of wall time
+        assert not emulator.moving() and "/1 1 stop" in command_lines(emulator)
+        stopped_mm = emulator.position_mm()
+        assert 0.0 < stopped_mm < 10.0
+        assert stage.position() == pytest.approx(stopped_mm, abs=MICROSTEP_MM)
+        stage.close()

@@ -30,8 +30,14 @@ Safety. Soft limits are checked before any byte is sent. `home` travels toward s
 to the home sensor and must end reading 0 (`home_reading_mm`), else it is an alarm and the stage
 stays unhomed. `WR` (no reference position) means
 the stage is not homed: absolute moves are refused until `home()`, unless the profile sets
-`allow_unhomed`. `WR` appearing after the stage was homed means the device reset and lost its
-position: moves are refused until `home()`. A fault flag (`F…`) during motion is an alarm.
+`allow_unhomed` (readings are then relative to the carriage at the device's power-up:
+`reference` "power-up"). The device keeps its reference between connections (it does not reset
+when its port opens), so a stage homed by an earlier command stays homed (`reference` "homed").
+`WR` appearing after the stage was homed means the device reset and lost its position: moves
+are refused until `home()`, and when the reply that shows it answers a motion command (which a
+device without its reference still runs) the axis is stopped at once. A fault flag (`F…`)
+during motion is an alarm. A move or homing still BUSY past its deadline is stopped
+(decelerating) before the timeout is raised, and the error says where it came to rest.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ from zcam.rig.errors import (
 log = logging.getLogger(__name__)
 
 MIN_FIRMWARE = 6.0
+MOTION_COMMANDS = ("move", "home")
 NO_WARNING = "--"
 NOT_HOMED = "WR"
 HOME_DIRECTION = -1  # `home` seeks the home sensor at the low end of the travel, then reads 0
@@ -207,6 +214,14 @@ class ZaberStageDriver:
         """True while absolute moves are refused: not homed (and not allowed), or reset."""
         return self._position_lost or not (self.homed or self.settings.allow_unhomed)
 
+    @property
+    def reference(self) -> str:
+        """What a reading is relative to (rig.devices.stage.REFERENCES): `homed` (the device
+        has its reference), `power-up` (WR, moves allowed by `allow_unhomed`), `none`."""
+        if self.needs_homing:
+            return "none"
+        return "homed" if self.homed else "power-up"
+
     # connection
 
     def connect(self) -> None:
@@ -234,14 +249,15 @@ class ZaberStageDriver:
         self.homed = NOT_HOMED not in self.warnings
         self._read_motion_settings()
         if not self.homed:
-            log.warning("%s: stage not homed (WR); home() before absolute moves", self.name)
+            log.debug("%s: stage not homed (WR); home() before absolute moves", self.name)
 
     def _read_warnings(self) -> None:
         reply = self._request("warnings")
         _count, *flags = reply.values or ["0"]
         self.warnings = frozenset(flags)
-        for flag in sorted(self.warnings):
-            log.warning("%s: warning %s (%s)", self.name, flag, warning_message(flag))
+        for flag in sorted(self.warnings):  # WR is said by `reference` and the refusals
+            level = logging.DEBUG if flag == NOT_HOMED else logging.WARNING
+            log.log(level, "%s: warning %s (%s)", self.name, flag, warning_message(flag))
 
     def _read_motion_settings(self) -> None:
         steps = self.settings.microsteps_per_mm
@@ -381,18 +397,35 @@ class ZaberStageDriver:
             if not reply.busy:
                 return position_mm
             if time.monotonic() > deadline:
-                raise StageTimeout(
-                    self.name, command, reply.line, f"still BUSY after {timeout_s:.2f} s"
-                )
+                detail = f"still BUSY after {timeout_s:.2f} s"
+                if not stopping:
+                    detail += self._stop_after_timeout()
+                raise StageTimeout(self.name, command, reply.line, detail)
             time.sleep(self.settings.poll_interval_s)
+
+    def _stop_after_timeout(self) -> str:
+        """Stop an axis still moving past its deadline (decelerating); what happened, to add
+        to the timeout's message."""
+        try:
+            self._halt("stop")
+            return f"; stopped it (stop) at reading {self.position():.4f} mm"
+        except StageError as exc:
+            return f"; stopping it failed: {exc}"
 
     def _check_flags(self, command: str, reply: ZaberReply) -> None:
         flag = reply.warning
         if flag == NOT_HOMED and self.homed:
             self.homed = False
             self._position_lost = True
+            stopped = ""
+            if command.startswith(MOTION_COMMANDS):
+                self._request("stop", check=False)  # the device runs moves without a reference
+                stopped = "; the axis was stopped at once"
             raise StageDisconnected(
-                self.name, command, reply.line, "device reset (WR after homing); home() first"
+                self.name,
+                command,
+                reply.line,
+                f"device reset (WR after homing){stopped}; home() first",
             )
         if flag.startswith("F"):
             raise StageAlarm(
