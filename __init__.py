@@ -23,6 +23,8 @@ The API (each function's docstring has its Parameters section):
 - `reconstruct_many(runs, calibration, out, *, settings, scheduler, resume, …) -> SweepOutcome`:
   every (run, setting) into out/<run>/<setting>/, on dask.distributed when installed.
 - `analyze(masks, …)`: the 3D MTF and resolution analysis of masks (paper §4).
+- `open_stage(profile) -> StageControl`: the profile's stage, to home, move (to a reading or a
+  gap), stop and ask for its status, as `zcam stage` does.
 - `load_profile(name_or_path) -> Profile`: a validated rig profile.
 
 Errors: `InputError` (invalid input: a profile, an argument, a file) and `RigError` (a device
@@ -47,6 +49,7 @@ _EXPORTS = {
     "Reconstruction": "zcam.rig.storage.volumes",
     "open_volume": "zcam.rig.storage.volumes",
     "analyze": "zcam.recon.analysis",
+    "open_stage": "zcam.rig.workflows.stage",
     "load_profile": "zcam.config.profile",
     "Profile": "zcam.config.profile",
     "InputError": "zcam.config.errors",
@@ -70,6 +73,7 @@ __all__ = [
     "import_stack",
     "load_profile",
     "open_run",
+    "open_stage",
     "open_volume",
     "reconstruct",
     "reconstruct_many",
@@ -87,6 +91,7 @@ if TYPE_CHECKING:
     from zcam.rig.workflows.calibrate import calibrate
     from zcam.rig.workflows.import_stack import import_stack
     from zcam.rig.workflows.reconstruct import reconstruct
+    from zcam.rig.workflows.stage import open_stage
     from zcam.rig.workflows.sweep import reconstruct_many
 
 

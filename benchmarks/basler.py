@@ -33,9 +33,10 @@ from printing import print_figures
 from pypylon import pylon
 
 from zcam.config.profile import load_profile, parse_profile
-from zcam.rig.devices.factory import grbl_emulator_settings, open_devices
+from zcam.rig.devices.factory import open_devices
 from zcam.rig.engine import RunState
 from zcam.rig.workflows.acquire import run_acquisition
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.grbl import GrblEmulator
 
 ROWS, COLUMNS = 1040, 1024

@@ -26,7 +26,7 @@ from pathlib import Path
 import serial
 
 from zcam.config.profile import load_profile
-from zcam.rig.devices.factory import grbl_emulator_settings
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.grbl import GrblEmulator
 
 SPEED_MM_S, ACCEL_MM_S2 = 1.0, 50.0

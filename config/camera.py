@@ -16,15 +16,15 @@ The registry (`CAMERA_BACKENDS`) is the one place that knows the camera kinds: e
 imported only when a camera is opened, so that a stage command never loads an SDK), the
 optional extra that installs its SDK, and whether it renders at an emulated stage (the virtual
 camera, which the simulated rig wires in). `register_camera` adds one (a new backend, or a
-test's own); the profile's `[camera]` block accepts every registered kind, and an unknown kind
-is refused in one line listing them. The registry lives here, below `rig`, because validating a
+test's own; `CAMERA_BACKENDS.unregister` removes it); the profile's `[camera]` block accepts
+every registered kind (config.registry), and an unknown kind is refused in one line listing
+them. The registry lives here, below `rig`, because validating a
 profile needs the settings models and `config` never imports `rig`.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
@@ -43,6 +43,7 @@ from zcam.config.base import (
 )
 from zcam.config.errors import InputError
 from zcam.config.optics import SensorSettings
+from zcam.config.registry import Registry
 from zcam.config.stage import reject_placeholder
 
 
@@ -260,46 +261,27 @@ class CameraBackend:
     renders_at_stage: bool = False
 
 
-CAMERA_BACKENDS: dict[str, CameraBackend] = {}
+CAMERA_BACKENDS: Registry[CameraBackend] = Registry("camera", CameraBlock)
 """Every registered camera backend, by kind."""
-
-_LISTENERS: list[Callable[[], None]] = []
 
 
 def register_camera(backend: CameraBackend) -> CameraBackend:
     """Add (or replace) a camera backend; profiles accept its kind from then on."""
-    fields = backend.settings.model_fields
-    kind_field = fields.get("kind")
-    if kind_field is None or kind_field.default != backend.kind:
-        raise InputError(
-            f"camera backend {backend.kind!r}: its settings model needs "
-            f"kind: Literal[{backend.kind!r}] = {backend.kind!r}"
-        )
-    missing = [name for name in ("frame_timeout_s", "discard_frames") if name not in fields]
+    missing = [
+        name
+        for name in ("frame_timeout_s", "discard_frames")
+        if name not in backend.settings.model_fields
+    ]
     if missing:
         raise InputError(
             f"camera backend {backend.kind!r}: its settings model lacks {', '.join(missing)}"
         )
-    CAMERA_BACKENDS[backend.kind] = backend
-    for listener in _LISTENERS:
-        listener()
-    return backend
-
-
-def on_camera_registered(listener: Callable[[], None]) -> None:
-    """Call `listener` after every later registration (the profile rebuilds its camera field)."""
-    _LISTENERS.append(listener)
+    return CAMERA_BACKENDS.register(backend)
 
 
 def camera_backend(kind: str) -> CameraBackend:
     """The backend of a camera kind; InputError listing the registered kinds when unknown."""
-    backend = CAMERA_BACKENDS.get(kind)
-    if backend is None:
-        raise InputError(
-            f"camera.kind: expected one of {', '.join(map(repr, sorted(CAMERA_BACKENDS)))}, "
-            f"got {kind!r}"
-        )
-    return backend
+    return CAMERA_BACKENDS[kind]
 
 
 for _backend in (

@@ -22,20 +22,14 @@ import re
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Union
+from typing import TYPE_CHECKING, Any
 
 import pydantic
-from pydantic import Field, model_validator
-from pydantic.fields import FieldInfo
+from pydantic import model_validator
 
 from zcam.config.arguments import as_path
 from zcam.config.base import Settings, Text
-from zcam.config.camera import (
-    CAMERA_BACKENDS,
-    CameraBlock,
-    SimCamera,
-    on_camera_registered,
-)
+from zcam.config.camera import CAMERA_BACKENDS, CameraBlock, SimCamera
 from zcam.config.errors import InputError
 from zcam.config.optics import GeometrySettings, MaskSettings, MSequenceMask, SensorSettings
 from zcam.config.plan import PlanSettings
@@ -43,24 +37,19 @@ from zcam.config.recon import ReconSettings
 from zcam.config.sim import SimSettings
 from zcam.config.stage import (
     PLACEHOLDER,
+    STAGE_BACKENDS,
     GrblStage,
-    StageSettings,
+    StageBlock,
     check_homing_geometry,
     default_sim_home_direction,
 )
 
-
-def camera_settings_type() -> Any:
-    """The `[camera]` block's type: the settings models of every registered camera backend,
-    told apart by `kind`."""
-    models = tuple(backend.settings for backend in CAMERA_BACKENDS.values())
-    return Annotated[Union[models], Field(discriminator="kind")]  # noqa: UP007
-
-
 if TYPE_CHECKING:
     CameraSettings = CameraBlock
+    StageSettings = StageBlock
 else:
-    CameraSettings = camera_settings_type()
+    CameraSettings = CAMERA_BACKENDS.block()
+    StageSettings = STAGE_BACKENDS.block()
 
 PROFILE_DIR = Path(__file__).parent / "profiles"
 MAX_PROFILE_BYTES = 8 * 1024 * 1024
@@ -107,17 +96,6 @@ class Profile(Settings):
     def frame_pixel_pitch_mm(self) -> float:
         """The pitch (mm) of the pixels the camera delivers: the sensor's, times its binning."""
         return self.sensor.pixel_pitch_mm * self.camera.frame_binning()
-
-
-def _rebuild_camera_field() -> None:
-    """Accept a camera kind registered after this module was loaded (`register_camera`)."""
-    Profile.model_fields["camera"] = FieldInfo.from_annotated_attribute(
-        camera_settings_type(), SimCamera()
-    )
-    Profile.model_rebuild(force=True)
-
-
-on_camera_registered(_rebuild_camera_field)
 
 
 def bundled_profiles() -> list[str]:

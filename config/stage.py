@@ -41,7 +41,9 @@ from __future__ import annotations
 
 import math
 import re
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -57,6 +59,8 @@ from zcam.config.base import (
     Text,
     ordered_range,
 )
+from zcam.config.errors import InputError
+from zcam.config.registry import Registry
 
 if TYPE_CHECKING:
     from zcam.config.optics import GeometrySettings
@@ -64,6 +68,8 @@ if TYPE_CHECKING:
 
 SIM_PORT = "sim"
 PLACEHOLDER = "FILL IN"
+GRBL_READBACK_MM = 0.001
+"""GRBL reports MPos in mm to 3 decimals."""
 NO_HOMING = "none"
 _HOMING_KEYS = ("home_direction", "home_position_mm")
 
@@ -106,10 +112,27 @@ def check_port(port: str, port_url: bool) -> str:
     )
 
 
-class _StageCommon(Settings):
-    port: Text = SIM_PORT
-    port_url: Bool = False
-    baudrate: Annotated[PositiveInt, Field(le=100_000_000)] = 115200
+@dataclass(frozen=True)
+class StepGrid:
+    """How finely a stage moves and reports: its (micro)steps per mm (None when the profile
+    does not say) and the resolution of its read-back (mm)."""
+
+    steps_per_mm: float | None = None
+    readback_resolution_mm: float = 0.0
+
+
+class StageBlock(Settings):
+    """What every stage block holds, whatever its backend: soft limits, tolerances, timeouts,
+    speeds and the homing cycle (see the module docstring). Each block declares its own
+    `kind` (a Literal); a block whose backend talks over a serial port is a `SerialStageBlock`.
+    `fixed_home_direction` is true for an axis that homes one way only (its `home_direction`
+    default is that way)."""
+
+    if TYPE_CHECKING:
+        kind: str
+
+    fixed_home_direction: ClassVar[bool] = False
+
     soft_limits_mm: tuple[Finite, Finite] = (1.0, 12.0)
     position_tolerance_mm: PositiveFloat = 0.002
     timeout_margin_s: PositiveSeconds = 1.0
@@ -125,8 +148,6 @@ class _StageCommon(Settings):
     backlash_mm: NonNegativeFloat = 0.0
 
     @field_validator(
-        "port",
-        "baudrate",
         "soft_limits_mm",
         "position_tolerance_mm",
         "max_speed_mm_s",
@@ -148,14 +169,6 @@ class _StageCommon(Settings):
     def _ordered(cls, value: tuple[float, float]) -> tuple[float, float]:
         return ordered_range(value)
 
-    @model_validator(mode="after")
-    def _port_is_a_device(self) -> _StageCommon:
-        try:
-            check_port(self.port, self.port_url)
-        except ValueError as exc:
-            raise ValueError(f"port: {exc}") from None
-        return self
-
     @field_validator("home_position_mm")
     @classmethod
     def _finite_home(cls, value: float | None) -> float | None:
@@ -164,7 +177,7 @@ class _StageCommon(Settings):
         return value
 
     @model_validator(mode="after")
-    def _home_beyond_the_soft_limits(self) -> _StageCommon:
+    def _home_beyond_the_soft_limits(self) -> StageBlock:
         if not self.homes:
             return self
         low, high = self.soft_limits_mm
@@ -215,9 +228,35 @@ class _StageCommon(Settings):
         return reading_mm
 
     @property
+    def step_grid(self) -> StepGrid:
+        """The stage's step grid (DESIGN.md §4); without one, frames keep their read-back."""
+        return StepGrid()
+
+    @property
     def is_sim(self) -> bool:
         """True when the profile asks for the emulated controller."""
-        return self.port == SIM_PORT
+        return False
+
+    @property
+    def device_label(self) -> str:
+        """How a message names the device: its port, else its kind."""
+        return f"kind {self.kind!r}"
+
+    def check_homing_side(self, geometry: GeometrySettings) -> None:
+        """Refuse (ValueError naming the key) a homing cycle that travels toward the mask:
+        from an unknown position it could reach it before any switch."""
+        if self.homes and self.home_sign * geometry.gap_per_stage_mm < 0:
+            away = "positive" if geometry.gap_per_stage_mm > 0 else "negative"
+            raise ValueError(
+                f"stage.home_direction: {self.home_direction!r} homes toward the mask "
+                f"(geometry.gap_per_stage_mm = {geometry.gap_per_stage_mm:g}), so a homing cycle "
+                f"from an unknown position could reach it; expected {away!r}, away from the mask"
+            )
+
+    def stated_motion(self) -> tuple[tuple[float, str] | None, tuple[float, str] | None]:
+        """The top speed (mm/s) and acceleration (mm/s²) the controller is stated to have in
+        the profile, each with the key that states it; None where the profile states none."""
+        return None, None
 
     def _require_for_bench(self, *names: str) -> None:
         missing = [name for name in names if name not in self.model_fields_set]
@@ -225,12 +264,48 @@ class _StageCommon(Settings):
             return
         also = f" (also required: {', '.join(missing[1:])})" if missing[1:] else ""
         raise ValueError(
-            f"{missing[0]}: required for a real stage (port {self.port!r}); write it in the "
+            f"{missing[0]}: required for a real stage ({self.device_label}); write it in the "
             f"profile, it has no safe default{also}"
         )
 
 
-class GrblStage(_StageCommon):
+class _SerialPort(Settings):
+    """The keys of a controller on a serial port (first in a serial stage block)."""
+
+    port: Text = SIM_PORT
+    port_url: Bool = False
+    baudrate: Annotated[PositiveInt, Field(le=100_000_000)] = 115200
+
+    @field_validator("port", "baudrate", mode="before")
+    @classmethod
+    def _no_placeholder_port(cls, value: Any) -> Any:
+        return reject_placeholder(value)
+
+    @model_validator(mode="after")
+    def _port_is_a_device(self) -> _SerialPort:
+        try:
+            check_port(self.port, self.port_url)
+        except ValueError as exc:
+            raise ValueError(f"port: {exc}") from None
+        return self
+
+
+class SerialStageBlock(StageBlock, _SerialPort):
+    """A stage block whose controller is on a serial port: `port`, `port_url` and `baudrate`
+    (see the module docstring)."""
+
+    @property
+    def is_sim(self) -> bool:
+        """True when the profile asks for the emulated controller."""
+        return self.port == SIM_PORT
+
+    @property
+    def device_label(self) -> str:
+        """How a message names the device: its port."""
+        return f"port {self.port!r}"
+
+
+class GrblStage(SerialStageBlock):
     """A GRBL 1.1 controller driving one axis.
 
     `steps_per_mm` is checked against the controller's `$100`-`$102` on connect (the default is
@@ -358,6 +433,24 @@ class GrblStage(_StageCommon):
         """One motor step, in mm."""
         return 1.0 / self.steps_per_mm
 
+    @property
+    def step_grid(self) -> StepGrid:
+        """`steps_per_mm`, with MPos reported to 3 decimals."""
+        return StepGrid(self.steps_per_mm, GRBL_READBACK_MM)
+
+    def stated_motion(self) -> tuple[tuple[float, str] | None, tuple[float, str] | None]:
+        """The axis's `$11x` (mm/min, as mm/s) and `$12x` (mm/s²) where
+        `[stage.controller_settings]` states them: GRBL caps every feed at its `$11x` and
+        accelerates at its `$12x` whatever the profile says."""
+        stated = self.controller_settings_by_number()
+        rate, accel = 110 + self.axis_index, 120 + self.axis_index
+        return (
+            (stated[rate] / 60.0, f'stage.controller_settings "${rate}"')
+            if rate in stated
+            else None,
+            (stated[accel], f'stage.controller_settings "${accel}"') if accel in stated else None,
+        )
+
     def quantize_mm(self, reading_mm: float) -> float:
         """The reading GRBL reaches for a target: whole steps from home (or from the power-up
         position without homing), half away from zero."""
@@ -366,7 +459,7 @@ class GrblStage(_StageCommon):
         return origin + steps / self.steps_per_mm
 
 
-class ZaberStage(_StageCommon):
+class ZaberStage(SerialStageBlock):
     """A Zaber stage speaking the ASCII protocol.
 
     `microsteps_per_mm` converts positions (Zaber devices count microsteps; a 0.047625 µm
@@ -378,6 +471,8 @@ class ZaberStage(_StageCommon):
     a checksummed command with one; if yours does not, `set comm.checksum 1` on it). Both are
     off by default, as the bench has run.
     """
+
+    fixed_home_direction: ClassVar[bool] = True
 
     kind: Literal["zaber"] = "zaber"
     home_direction: Literal["positive", "negative"] = "negative"
@@ -423,6 +518,29 @@ class ZaberStage(_StageCommon):
         """0: the device's home sensor, the low end of its travel."""
         return 0.0
 
+    @property
+    def step_grid(self) -> StepGrid:
+        """`microsteps_per_mm`; `get pos` reports whole microsteps."""
+        return StepGrid(self.microsteps_per_mm, 1.0 / self.microsteps_per_mm)
+
+    def check_homing_side(self, geometry: GeometrySettings) -> None:
+        """A Zaber axis whose readings grow away from the mask homes toward it, to its home
+        sensor at the low end of its travel: no carriage position comes closer than the
+        sensor's, which must keep the gap."""
+        if geometry.gap_per_stage_mm < 0:
+            super().check_homing_side(geometry)
+            return
+        switch_mm = self.switch_reading_mm
+        gap_mm = geometry.gap_mm(switch_mm)
+        if not gap_mm >= geometry.min_safe_gap_mm:
+            raise ValueError(
+                f"geometry.gap_at_stage_zero_mm: a Zaber axis homes toward the mask here "
+                f"(geometry.gap_per_stage_mm = {geometry.gap_per_stage_mm:g}), to its home sensor "
+                f"at stage reading {switch_mm:g} mm, where the gap is {gap_mm:.4g} mm, below "
+                f"geometry.min_safe_gap_mm ({geometry.min_safe_gap_mm} mm); mount the stage so "
+                f"that home is away from the mask (gap_per_stage_mm = -1)"
+            )
+
     def _home_inside_the_soft_limits(self, far_mm: float) -> str:
         return (
             f"soft_limits_mm: expected soft limits at or above 0 mm (a Zaber axis homes to "
@@ -430,17 +548,15 @@ class ZaberStage(_StageCommon):
         )
 
 
-StageSettings = Annotated[GrblStage | ZaberStage, Field(discriminator="kind")]
-
-
 def check_homing_geometry(
-    stage: _StageCommon, geometry: GeometrySettings, plan: PlanSettings
+    stage: StageBlock, geometry: GeometrySettings, plan: PlanSettings
 ) -> None:
     """Refuse (ValueError naming the keys) a rig whose sensor could come within
     `geometry.min_safe_gap_mm` of the mask: soft limits too close, a homing cycle that travels
-    toward the mask (from an unknown position it could reach it before any switch), or a plan
-    whose approach overshoots too close. The home position and the switch lie beyond the soft
-    limits on the home side, so with homing away from the mask they are farther still."""
+    toward the mask (`StageBlock.check_homing_side`: from an unknown position it could reach it
+    before any switch), or a plan whose approach overshoots too close. The home position and
+    the switch lie beyond the soft limits on the home side, so with homing away from the mask
+    they are farther still."""
     safe_mm = geometry.min_safe_gap_mm
     for limit_mm in stage.soft_limits_mm:
         gap_mm = geometry.gap_mm(limit_mm)
@@ -450,15 +566,7 @@ def check_homing_geometry(
                 f"geometry.min_safe_gap_mm ({safe_mm} mm) behind the mask, but {limit_mm} mm gives "
                 f"a gap of {gap_mm:.4g} mm through geometry"
             )
-    if isinstance(stage, ZaberStage) and geometry.gap_per_stage_mm > 0:
-        _check_zaber_homes_clear_of_the_mask(stage, geometry)
-    elif stage.homes and stage.home_sign * geometry.gap_per_stage_mm < 0:
-        away = "positive" if geometry.gap_per_stage_mm > 0 else "negative"
-        raise ValueError(
-            f"stage.home_direction: {stage.home_direction!r} homes toward the mask "
-            f"(geometry.gap_per_stage_mm = {geometry.gap_per_stage_mm:g}), so a homing cycle "
-            f"from an unknown position could reach it; expected {away!r}, away from the mask"
-        )
+    stage.check_homing_side(geometry)
     nearest_mm = min(plan.gaps_mm) if plan.spacing == "explicit" else plan.gap_near_mm
     approach_mm = nearest_mm
     if plan.approach == "from_near":
@@ -470,22 +578,6 @@ def check_homing_geometry(
         )
 
 
-def _check_zaber_homes_clear_of_the_mask(stage: ZaberStage, geometry: GeometrySettings) -> None:
-    """A Zaber axis whose readings grow away from the mask homes toward it, to its home sensor
-    at the low end of its travel: no carriage position comes closer than the sensor's, which
-    must keep the gap."""
-    switch_mm = stage.switch_reading_mm
-    gap_mm = geometry.gap_mm(switch_mm)
-    if not gap_mm >= geometry.min_safe_gap_mm:
-        raise ValueError(
-            f"geometry.gap_at_stage_zero_mm: a Zaber axis homes toward the mask here "
-            f"(geometry.gap_per_stage_mm = {geometry.gap_per_stage_mm:g}), to its home sensor at "
-            f"stage reading {switch_mm:g} mm, where the gap is {gap_mm:.4g} mm, below "
-            f"geometry.min_safe_gap_mm ({geometry.min_safe_gap_mm} mm); mount the stage so that "
-            f"home is away from the mask (gap_per_stage_mm = -1)"
-        )
-
-
 def default_sim_home_direction(profile: Any) -> Any:
     """A raw profile (dict) whose simulated GRBL stage states no `home_direction`, given the one
     away from the mask (the sign of `geometry.gap_per_stage_mm`); anything else unchanged. A real
@@ -493,7 +585,10 @@ def default_sim_home_direction(profile: Any) -> Any:
     if not isinstance(profile, dict):
         return profile
     stage, geometry = profile.get("stage"), profile.get("geometry", {})
-    if not isinstance(stage, dict) or "home_direction" in stage or stage.get("kind") == "zaber":
+    if not isinstance(stage, dict) or "home_direction" in stage:
+        return profile
+    backend = STAGE_BACKENDS.get(stage.get("kind", ""))
+    if backend is None or backend.settings.fixed_home_direction or backend.emulator is None:
         return profile
     if stage.get("port", SIM_PORT) != SIM_PORT or not isinstance(geometry, dict):
         return profile
@@ -502,3 +597,109 @@ def default_sim_home_direction(profile: Any) -> Any:
         return profile
     direction = "positive" if gain > 0 else "negative"
     return {**profile, "stage": {**stage, "home_direction": direction}}
+
+
+class Capability(StrEnum):
+    """An optional operation a stage backend's driver offers (a method of that name), which a
+    command asks for by capability, never by kind."""
+
+    UNLOCK = "unlock"
+    """Clear an alarm lock without homing (GRBL `$X`); the position is then unverified."""
+    RESUME = "resume"
+    """End a feed hold (GRBL `~`), resuming any interrupted move; returns the state after."""
+    NOTICE_UNASKED = "notice_unasked"
+    """Read what the controller sent while no command ran (a service calls it between
+    requests): True when a reset seen there lost the position."""
+
+
+@dataclass(frozen=True)
+class StageBackend:
+    """One stage backend: everything zcam needs to know about it.
+
+    `settings` is its block's model (its `step_grid` is the backend's step grid). `driver` is
+    `module:Class`, a `rig.devices.stage.StageBase` called as `Class(settings, port=…,
+    geometry=…)` (`port` only for a serial backend, and only to point it at an emulator's pty),
+    imported only when a stage opens. `emulator` is `module:function`, called as
+    `function(settings, faults, **options)` for the controller a block describes, or with
+    `settings=None` for a stock controller (`zcam sim serve KIND`), returning an unstarted
+    emulator on a pty; None when the backend has none. `serial`: its port is a serial device
+    (a lock and a control socket while it is open, `zcam stage P serve`). `capabilities`: the
+    optional operations its driver offers. `keeps_reference`: the device keeps its homing
+    between connections (a Zaber's reference; a GRBL board forgets it when it resets).
+    `unhomed_reason`: why such a device is not homed, said when a move is refused (a Zaber
+    reports WR). `resets_on_open`: the controller may reset when its port opens (an Arduino's GRBL), so its
+    emulator takes `auto_reset`. `simulated`: the stage is software only (no device moves), so
+    the virtual camera may render at its read-back. `extra` and `sdk`: the optional dependency
+    group that installs its library (`pip install 'zcam[EXTRA]'`) and the module it provides.
+    """
+
+    kind: str
+    settings: type[StageBlock]
+    driver: str
+    emulator: str | None = None
+    serial: bool = True
+    capabilities: frozenset[Capability] = frozenset()
+    keeps_reference: bool = False
+    unhomed_reason: str = ""
+    resets_on_open: bool = False
+    simulated: bool = False
+    extra: str | None = None
+    sdk: str | None = None
+
+    def offers(self, capability: Capability) -> bool:
+        """Whether the backend's driver offers `capability`."""
+        return capability in self.capabilities
+
+
+STAGE_BACKENDS: Registry[StageBackend] = Registry("stage", StageBlock)
+"""Every registered stage backend, by kind."""
+
+
+def register_stage(backend: StageBackend) -> StageBackend:
+    """Add (or replace) a stage backend; profiles accept its kind from then on."""
+    if backend.serial != issubclass(backend.settings, SerialStageBlock):
+        want = "a SerialStageBlock" if backend.serial else "a StageBlock without a port"
+        raise InputError(
+            f"stage backend {backend.kind!r}: serial = {backend.serial}, so its settings model "
+            f"must be {want}"
+        )
+    if backend.emulator is not None and not backend.serial:
+        raise InputError(
+            f"stage backend {backend.kind!r}: an emulator serves a pty, so the backend is serial"
+        )
+    return STAGE_BACKENDS.register(backend)
+
+
+def lacks(kind: str, capability: Capability) -> InputError:
+    """The refusal of an operation the stage's backend does not offer, naming those that do."""
+    offering = [b.kind for b in STAGE_BACKENDS.values() if b.offers(capability)]
+    return InputError(
+        f"stage.kind: {kind!r} has no {capability.value}; the stages that have it: "
+        f"{', '.join(map(repr, offering)) or 'none'}"
+    )
+
+
+def stage_backend(kind: str) -> StageBackend:
+    """The backend of a stage kind; InputError listing the registered kinds when unknown."""
+    return STAGE_BACKENDS[kind]
+
+
+for _backend in (
+    StageBackend(
+        "grbl",
+        GrblStage,
+        "zcam.rig.devices.grbl:GrblStageDriver",
+        emulator="zcam.sim.emulators:grbl_emulator",
+        capabilities=frozenset(Capability),
+        resets_on_open=True,
+    ),
+    StageBackend(
+        "zaber",
+        ZaberStage,
+        "zcam.rig.devices.zaber:ZaberStageDriver",
+        emulator="zcam.sim.emulators:zaber_emulator",
+        keeps_reference=True,
+        unhomed_reason="the device reports WR: no reference position since it powered up",
+    ),
+):
+    register_stage(_backend)

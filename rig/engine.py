@@ -55,7 +55,7 @@ import numpy as np
 from tqdm import tqdm
 
 from zcam.config.errors import InputError
-from zcam.config.stage import GrblStage, StageSettings
+from zcam.config.stage import StageBlock
 from zcam.rig.devices.camera import Camera, Reporting, Shutter
 from zcam.rig.devices.stage import Stage
 from zcam.rig.errors import (
@@ -127,9 +127,6 @@ class Attempt:
 
 StatusCallback = Callable[[RunStatus], None]
 
-GRBL_READBACK_MM = 0.001
-"""GRBL reports MPos in mm to 3 decimals."""
-
 
 @dataclass(frozen=True)
 class StageSteps:
@@ -140,11 +137,10 @@ class StageSteps:
     readback_resolution_mm: float = 0.0
 
     @classmethod
-    def from_settings(cls, settings: StageSettings) -> StageSteps:
-        """From the profile: GRBL's `steps_per_mm` (3-decimal MPos), Zaber's microsteps."""
-        if isinstance(settings, GrblStage):
-            return cls(settings.steps_per_mm, GRBL_READBACK_MM)
-        return cls(settings.microsteps_per_mm, 1.0 / settings.microsteps_per_mm)
+    def from_settings(cls, settings: StageBlock) -> StageSteps:
+        """From the profile: the step grid its stage backend declares (`StageBlock.step_grid`)."""
+        grid = settings.step_grid
+        return cls(grid.steps_per_mm, grid.readback_resolution_mm)
 
     def stage_mm(self, commanded_mm: float, readback_mm: float) -> tuple[float, str]:
         """The stage reading of a frame and where it came from ("commanded" or "readback"):

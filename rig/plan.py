@@ -50,7 +50,7 @@ from zcam.config.errors import InputError
 from zcam.config.optics import GeometrySettings
 from zcam.config.plan import PlanSettings
 from zcam.config.profile import Profile
-from zcam.config.stage import GrblStage, StageSettings
+from zcam.config.stage import StageBlock
 from zcam.recon.grids import inverse_gaps_mm
 from zcam.rig.devices.stage import check_sim_camera
 from zcam.rig.devices.timing import move_duration_s
@@ -216,7 +216,7 @@ def check_duration(events: Sequence[Event], move_time_s: MoveTime) -> None:
 def check_devices(profile: Profile) -> None:
     """Refuse the simulated camera with a real stage (it renders at an emulator's position),
     and a camera asked for frames of another shape than `sensor.shape`."""
-    check_sim_camera(profile.camera.kind, profile.stage.port)
+    check_sim_camera(profile.camera.kind, profile.stage)
     requested = getattr(profile.camera, "frame_shape", None)
     if requested is not None and tuple(requested) != tuple(profile.sensor.shape):
         rows, columns = profile.sensor.shape
@@ -273,23 +273,21 @@ class StageMotion:
         )
 
 
-def stage_motion(stage: StageSettings) -> StageMotion:
-    """The slower of the profile's `max_speed_mm_s` and `accel_mm_s2` and, for a GRBL stage,
-    the axis's `$11x` (mm/min) and `$12x` (mm/s²) where `[stage.controller_settings]` states
-    them: GRBL caps every feed at its `$11x` and accelerates at its `$12x` whatever the profile
-    says, and the driver refuses a controller whose settings differ from the stated ones.
+def stage_motion(stage: StageBlock) -> StageMotion:
+    """The slower of the profile's `max_speed_mm_s` and `accel_mm_s2` and what the profile
+    states of the controller's own (`StageBlock.stated_motion`: a GRBL axis's `$11x` and
+    `$12x` in `[stage.controller_settings]`, which GRBL holds to whatever the profile says, and
+    the driver refuses a controller whose settings differ from the stated ones).
     Nothing here opens the port: a controller's value the profile does not state is not known
     to `zcam plan`, whose estimate then assumes the profile's (the driver's timeouts use the
     controller's, read on connect)."""
     speed = (stage.max_speed_mm_s, "stage.max_speed_mm_s")
     accel = (stage.accel_mm_s2, "stage.accel_mm_s2")
-    if isinstance(stage, GrblStage):
-        stated = stage.controller_settings_by_number()
-        rate, axis_accel = 110 + stage.axis_index, 120 + stage.axis_index
-        if rate in stated and stated[rate] / 60.0 < speed[0]:
-            speed = (stated[rate] / 60.0, f'stage.controller_settings "${rate}"')
-        if axis_accel in stated and stated[axis_accel] < accel[0]:
-            accel = (stated[axis_accel], f'stage.controller_settings "${axis_accel}"')
+    stated_speed, stated_accel = stage.stated_motion()
+    if stated_speed is not None and stated_speed[0] < speed[0]:
+        speed = stated_speed
+    if stated_accel is not None and stated_accel[0] < accel[0]:
+        accel = stated_accel
     return StageMotion(speed[0], accel[0], speed[1], accel[1])
 
 

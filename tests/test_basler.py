@@ -51,11 +51,12 @@ from zcam.rig.devices.camera import (  # noqa: E402
     Shutter,
     check_camera_frames,
 )
-from zcam.rig.devices.factory import Devices, grbl_emulator_settings, open_camera  # noqa: E402
+from zcam.rig.devices.factory import Devices, open_camera  # noqa: E402
 from zcam.rig.devices.simulated import SimulatedCamera, open_sim_rig  # noqa: E402
 from zcam.rig.errors import CameraError  # noqa: E402
 from zcam.rig.storage.runs import open_run  # noqa: E402
 from zcam.rig.workflows.acquire import run_acquisition  # noqa: E402
+from zcam.sim.emulators import grbl_emulator_settings  # noqa: E402
 from zcam.sim.grbl import GrblEmulator  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings(

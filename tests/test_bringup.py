@@ -27,9 +27,9 @@ import serial
 
 from zcam.config.profile import load_profile
 from zcam.rig.devices import ownership
-from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.service import ServiceStage
 from zcam.rig.errors import StageLimit
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.grbl import GrblEmulator, GrblEmulatorSettings
 from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 

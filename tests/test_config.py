@@ -123,7 +123,8 @@ def _settings_classes() -> list[type[Settings]]:
     found, todo = [], [Settings]
     while todo:
         for sub in todo.pop().__subclasses__():
-            if sub.__module__.startswith("zcam.config.") and not sub.__name__.startswith("_"):
+            public = sub.__module__.startswith("zcam.config.") and not sub.__name__.startswith("_")
+            if public and sub not in found:
                 found.append(sub)
             todo.append(sub)
     return sorted(found, key=lambda cls: cls.__name__)
@@ -154,6 +155,8 @@ EXAMPLES: dict[str, dict[str, Any]] = {
         "controller_settings": {"$22": 1.0},
     },
     "ZaberStage": {"home_position_mm": 0.0},
+    "StageBlock": {"home_position_mm": 12.0},
+    "SerialStageBlock": {"home_position_mm": 12.0},
     "ReconSettings": {"lambda_rel": 0.01, "roi": [0, 0, 64, 48]},
     "PlanSettings": {"spacing": "explicit", "gaps_mm": [5.0, 6.0]},
     "PointsScene": {"weights": [1.0]},

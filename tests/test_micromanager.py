@@ -33,12 +33,13 @@ from zcam.config.optics import SensorSettings  # noqa: E402
 from zcam.config.profile import ProfileError, load_profile, validate_profile  # noqa: E402
 from zcam.rig import cli  # noqa: E402
 from zcam.rig.devices.camera import check_camera_frames  # noqa: E402
-from zcam.rig.devices.factory import grbl_emulator_settings, open_camera  # noqa: E402
+from zcam.rig.devices.factory import open_camera  # noqa: E402
 from zcam.rig.devices.micromanager_camera import MicroManagerCameraDriver  # noqa: E402
 from zcam.rig.errors import CameraError  # noqa: E402
 from zcam.rig.plan import checked_plan  # noqa: E402
 from zcam.rig.storage.runs import open_run  # noqa: E402
 from zcam.rig.workflows.acquire import run_acquisition  # noqa: E402
+from zcam.sim.emulators import grbl_emulator_settings  # noqa: E402
 from zcam.sim.grbl import GrblEmulator  # noqa: E402
 
 CAMERA_CFG = """\

@@ -27,12 +27,12 @@ import pytest
 from zcam.config import toml_text
 from zcam.config.errors import InputError
 from zcam.config.profile import load_profile, validate_profile
-from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.simulated import open_sim_rig, profile_truth
 from zcam.rig.engine import FinishReason, RunState
 from zcam.rig.plan import checked_plan
 from zcam.rig.storage.runs import JOURNAL_NAME, open_run, read_journal
 from zcam.rig.workflows.acquire import run_acquisition
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.faults import Faults
 from zcam.sim.grbl import GrblEmulator
 

@@ -26,7 +26,6 @@ import serial
 from zcam.config.errors import InputError
 from zcam.config.profile import validate_profile
 from zcam.config.stage import GrblStage
-from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.grbl import (
     GrblReplyError,
     GrblStageDriver,
@@ -46,6 +45,7 @@ from zcam.rig.errors import (
     StageTimeout,
 )
 from zcam.rig.plan import checked_plan
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.faults import Faults
 from zcam.sim.grbl import GrblEmulator, GrblEmulatorSettings
 

@@ -384,7 +384,7 @@ def test_sim_serve_sigusr1_browns_the_board_out():
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["zaber", "--no-auto-reset"], "--no-auto-reset: a Zaber device does not reset"),
+        (["zaber", "--no-auto-reset"], "--no-auto-reset: a zaber controller does not reset"),
         (["zaber", "--profile", "sim"], "--profile: sim describes a grbl stage, not zaber"),
         (["grbl", "--profile", "bench-zaber"], "stage.microsteps_per_mm: fill in this bench"),
     ],

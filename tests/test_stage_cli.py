@@ -25,10 +25,8 @@ import serial
 
 import zcam.rig.cli
 from zcam.config.profile import PROFILE_DIR, load_profile, parse_profile
-from zcam.rig.cli import stage as stage_cli
 from zcam.rig.devices.factory import (
     EmulatedStage,
-    grbl_emulator_settings,
     open_camera,
     open_stage,
     stage_driver,
@@ -36,6 +34,7 @@ from zcam.rig.devices.factory import (
 from zcam.rig.devices.grbl import GrblStageDriver
 from zcam.rig.devices.opencv_camera import OpenCVCameraDriver
 from zcam.rig.devices.zaber import ZaberStageDriver
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.grbl import GrblEmulator
 
 PROFILE = """
@@ -101,7 +100,9 @@ def test_move_outside_the_soft_limits_is_refused_before_the_port_opens(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     opened: list[object] = []
-    monkeypatch.setattr(stage_cli, "open_stage", lambda profile: opened.append(profile))
+    monkeypatch.setattr(
+        "zcam.rig.devices.factory.open_stage", lambda profile: opened.append(profile)
+    )
     code, _, err = _run(capsys, "stage", _profile(tmp_path, "grbl"), "move", "9.5")
     assert code == 2
     assert re.search(
@@ -329,7 +330,7 @@ def test_unlock_clears_the_alarm_lock_with_a_warning_and_resume_ends_a_hold(
     code, report, err = _run(capsys, "stage", profile, "resume", "--json")
     assert code == 0, err
     code, _, err = _run(capsys, "stage", _profile(tmp_path, "zaber"), "unlock")
-    assert code == 2 and "it is a GRBL command" in err
+    assert code == 2 and "stage.kind: 'zaber' has no unlock; the stages that have it: 'grbl'" in err
 
 
 # --- a controller that outlives the command ------------------------------------------------

@@ -30,7 +30,6 @@ import pytest
 
 from zcam.config.stage import GrblStage, ZaberStage
 from zcam.rig.devices import ownership
-from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.grbl import GrblStageDriver
 from zcam.rig.devices.service import OwnedStage, request_stop
 from zcam.rig.devices.stage import Stage
@@ -46,6 +45,7 @@ from zcam.rig.errors import (
     StageTimeout,
 )
 from zcam.sim import grbl as grbl_sim
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.faults import Faults
 from zcam.sim.grbl import GrblEmulator
 from zcam.sim.pty import PtyDevice

@@ -1,9 +1,11 @@
-"""`zcam sim serve grbl|zaber`: serve a controller emulator on a pty until interrupted.
+"""`zcam sim serve KIND`: serve a controller emulator on a pty until interrupted.
 
 Prints the device path on stdout (one line, flushed) and serves until SIGINT or SIGTERM, then
 closes the pty and exits 130 (interrupted, DESIGN.md §7). `--faults KEY=VALUE,...` injects
 faults into the emulator, with the keys of a profile's `[sim.stage_faults]` block (checked
-the same way: a bad key or value exits 2 naming it, before anything is served).
+the same way: a bad key or value exits 2 naming it, before anything is served). KIND is a
+registered stage backend with an emulator (`grbl`, `zaber`; config.stage.STAGE_BACKENDS); another
+exits 2 listing them.
 
 The emulated controller is a stock one (GRBL 1.1h defaults: `$22=0`, 250 steps/mm, …; a Zaber
 as shipped) unless `--profile P` gives it the controller P's `[stage]` block describes, as
@@ -29,9 +31,9 @@ from zcam.config.errors import InputError
 from zcam.rig.errors import ExitCode
 
 if TYPE_CHECKING:
-    from zcam.config.stage import StageSettings
+    from zcam.config.stage import StageBlock
+    from zcam.rig.devices.stage import EmulatedController
     from zcam.sim.faults import Faults
-    from zcam.sim.pty import PtyDevice
 
 
 def _positive_float(text: str) -> float:
@@ -44,7 +46,7 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def profile_stage(name_or_path: str) -> StageSettings:
+def profile_stage(name_or_path: str) -> StageBlock:
     """The `[stage]` block of a profile as the controller to emulate: validated with the
     profile's geometry and plan (the homing checks need them), its port taken as the
     emulator's own."""
@@ -65,14 +67,19 @@ def profile_stage(name_or_path: str) -> StageSettings:
     return validate_profile(subset, source=path.name, base_dir=path.parent).stage
 
 
-def _emulator(args: argparse.Namespace, faults: Faults) -> PtyDevice:
-    if args.no_auto_reset and args.controller != "grbl":
-        raise InputError("--no-auto-reset: a Zaber device does not reset when its port opens")
+def _emulator(args: argparse.Namespace, faults: Faults) -> EmulatedController:
+    from zcam.config.stage import stage_backend
+    from zcam.sim.emulators import emulator_function
+
+    emulate = emulator_function(args.controller)
+    if args.no_auto_reset and not stage_backend(args.controller).resets_on_open:
+        raise InputError(
+            f"--no-auto-reset: a {args.controller} controller does not reset when its port opens"
+        )
     reset = {"auto_reset": False} if args.no_auto_reset else {}
     if args.profile is None:
-        from zcam.sim.emulators import make_emulator
-
-        return make_emulator(args.controller, args.time_scale, faults, **reset)
+        stock: EmulatedController = emulate(None, faults, time_scale=args.time_scale, **reset)
+        return stock
     settings = profile_stage(args.profile)
     if settings.kind != args.controller:
         raise InputError(
@@ -119,7 +126,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="serve a controller emulator on a pseudo-terminal until Ctrl-C",
         description="Print the emulator's device path, then serve it until Ctrl-C (exit 130).",
     )
-    serve.add_argument("controller", choices=("grbl", "zaber"), help="which firmware to emulate")
+    serve.add_argument(
+        "controller",
+        metavar="KIND",
+        help="which stage backend's controller to emulate (grbl, zaber)",
+    )
     serve.add_argument(
         "--time-scale",
         type=_positive_float,

@@ -1,5 +1,8 @@
 """`zcam stage PROFILE status|home|move MM|stop|unlock|resume|serve|release`: stage bring-up.
 
+Argument parsing and printing only: the work is `zcam.open_stage` and its siblings
+(rig.workflows.stage).
+
 A serial port has one owner at a time (DESIGN.md §6). Without a service, each command opens the
 port, does one thing and releases it; a controller that resets when its port opens (an
 Arduino's GRBL) then loses its homing between commands. `serve` opens the port once and holds
@@ -12,8 +15,9 @@ would (a `move` exits 130, an `acquire` stops resumable).
 
 Connecting first asks the controller what state it is in (it may have been left moving, in a
 feed hold or in an alarm by an earlier session) and says so in one line; `stop` works from every
-state, `resume` ends a feed hold (`~`) and `unlock` clears a GRBL alarm lock without homing
-(`$X`: the position is then unverified). `move` takes a stage reading in mm, or a gap with
+state; where the stage's backend offers them, `resume` ends a feed hold (GRBL `~`) and `unlock`
+clears an alarm lock without homing (GRBL `$X`: the position is then unverified); a backend
+without one refuses it (exit 2) naming the kinds that have it. `move` takes a stage reading in mm, or a gap with
 `--gap` (mapped through the profile's geometry), after homing with `--home`; it gets the same
 soft-limit check as a plan, before the port is even opened, so a refused move sends nothing and
 exits 2. An unhomed stage refuses `move` (and `zcam acquire`) with exit 1, naming `--home` and
@@ -30,66 +34,21 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import signal
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from zcam.config.errors import InputError
 from zcam.rig.errors import ExitCode, PortBusy, StageError
 
 if TYPE_CHECKING:
-    from zcam.config.profile import Profile
-    from zcam.rig.devices.factory import OpenedStage
+    from zcam.rig.workflows.stage import StageControl
 
 
-def load_profile(name_or_path: str) -> Profile:
-    """The validated profile (pydantic and the settings models are imported only when used)."""
-    from zcam.config.profile import load_profile as load
+def _control(args: argparse.Namespace) -> StageControl:
+    """The profile's stage, unconnected (the devices are imported only when used)."""
+    from zcam.rig.workflows.stage import open_stage
 
-    return load(name_or_path)
-
-
-def open_stage(profile: Profile) -> OpenedStage:
-    """The profile's stage driver, unconnected (the devices are imported only when used)."""
-    from zcam.rig.devices.factory import open_stage as open_profile_stage
-
-    return open_profile_stage(profile)
-
-
-def check_move(profile: Profile, position_mm: float) -> None:
-    """Refuse a target outside the stage's soft limits (InputError, nothing sent)."""
-    low, high = profile.stage.soft_limits_mm
-    if not low <= position_mm <= high:
-        raise InputError(
-            f"move: target {position_mm:.4f} mm: expected inside the stage soft limits "
-            f"[{low}, {high}] mm"
-        )
-
-
-def _driver(stage: Any) -> Any:
-    """The protocol driver behind an emulated stage (or the stage itself)."""
-    return getattr(stage, "driver", stage)
-
-
-def _report(
-    profile: Profile, stage: Any, position_mm: float | None, **extra: Any
-) -> dict[str, Any]:
-    from zcam.rig.devices.stage import describe_reference
-
-    driver = _driver(stage)
-    report: dict[str, Any] = {"stage": stage.name, "firmware": stage.firmware}
-    if state := getattr(driver, "found_state", ""):
-        report["state"] = state
-    if note := getattr(driver, "state_note", ""):
-        report["note"] = note
-    if position_mm is not None:
-        report["position_mm"] = position_mm
-        report["gap_mm"] = profile.geometry.gap_mm(position_mm)
-    if reference := getattr(driver, "reference", ""):
-        report["reference"] = describe_reference(reference)
-    report["soft_limits_mm"] = list(profile.stage.soft_limits_mm)
-    return report | extra
+    return open_stage(args.profile)
 
 
 def _print(report: dict[str, Any], as_json: bool) -> None:
@@ -101,209 +60,71 @@ def _print(report: dict[str, Any], as_json: bool) -> None:
         print(f"{key}: {shown}")
 
 
-def _position(stage: Any) -> float | None:
-    """The reading, or None while the controller cannot say (it is moving or held)."""
-    from zcam.rig.errors import StageRejected
-
-    try:
-        return float(stage.position())
-    except StageRejected:
-        if getattr(_driver(stage), "identified", True):
-            raise
-        return None
-
-
 def _status(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    with open_stage(profile) as stage:
-        needs_homing = bool(getattr(stage, "needs_homing", False))
-        _print(_report(profile, stage, _position(stage), needs_homing=needs_homing), args.json)
+    with _control(args) as control:
+        status = control.status()
+        _print(status.report(needs_homing=status.needs_homing), args.json)
     return 0
 
 
 def _home(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    with open_stage(profile) as stage:
-        stage.home()
-        _print(_report(profile, stage, stage.position()), args.json)
+    with _control(args) as control:
+        control.home()
+        _print(control.status(float(control.stage.position())).report(), args.json)
     return 0
 
 
-def _stopping_on_interrupt(stage: Any, action: Callable[[], float]) -> float:
-    """Run `action`; on Ctrl-C hold and stop the stage (a second Ctrl-C cannot cut the stop
-    short, which is bounded by the deceleration time), then let the interrupt through."""
-    try:
-        return action()
-    except KeyboardInterrupt:
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            stage.stop()
-        finally:
-            signal.signal(signal.SIGINT, previous)
-        raise
-
-
 def _move(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    position_mm = profile.geometry.stage_mm(args.mm) if args.gap else args.mm
-    check_move(profile, position_mm)
-    with open_stage(profile) as stage:
-        from zcam.rig.devices.stage import not_homed, reset_on_open
-
-        if args.home:
-            stage.home()
-        elif getattr(stage, "needs_homing", False):
-            raise not_homed(stage, profile.stage)
-        elif getattr(_driver(stage), "reset_on_connect", False) and not profile.stage.homes:
-            raise reset_on_open(stage, profile.stage)
-        readback_mm = _stopping_on_interrupt(
-            stage, lambda: stage.move_to(position_mm, profile.plan.settle_s)
-        )
-        _print(_report(profile, stage, readback_mm, commanded_mm=position_mm), args.json)
+    control = _control(args)
+    target_mm = control.target_mm(args.mm, gap=args.gap)
+    with control:
+        readback_mm = control.move_to(target_mm, home=args.home)
+        _print(control.status(readback_mm).report(commanded_mm=target_mm), args.json)
     return 0
 
 
 def _stop(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    from zcam.rig.devices.ownership import holder, is_owned_port
+    from zcam.rig.workflows.stage import stop_stage
 
-    port = profile.stage.port
-    owner = holder(port) if is_owned_port(port) else None
-    if owner is None:
-        with open_stage(profile) as stage:
-            stage.stop()
-            _print(_report(profile, stage, _position(stage)), args.json)
-        return 0
-    from zcam.rig.devices.service import request_stop
-
-    reply = request_stop(port, owner)
-    state = reply.get("state", {})
-    report: dict[str, Any] = {"stage": port, "stopped_through": owner.describe()}
-    if found := state.get("found_state"):
-        report["state"] = found
-    if reference := state.get("reference"):
-        from zcam.rig.devices.stage import describe_reference
-
-        report["reference"] = describe_reference(reference)
-    position_mm = reply.get("result", {}).get("position_mm")
-    if position_mm is not None:
-        report["position_mm"] = float(position_mm)
-        report["gap_mm"] = profile.geometry.gap_mm(float(position_mm))
-    _print(report, args.json)
+    _print(stop_stage(args.profile), args.json)
     return 0
 
 
 def _serve(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    settings = profile.stage
-    from zcam.rig.devices.ownership import is_owned_port
-
-    if not is_owned_port(settings.port):
-        raise InputError(
-            f"stage.port: serve owns a serial device (/dev/ttyUSB0, a pty of zcam sim serve), "
-            f"got {settings.port!r}"
-        )
-    from zcam.rig.devices.factory import stage_driver
-    from zcam.rig.devices.service import OwnedStage
+    from zcam.rig.workflows.stage import serve_stage
 
     def say(line: str) -> None:
         print(f"{time.strftime('%H:%M:%S')} {line}", flush=True)
 
-    stage = OwnedStage(stage_driver(settings), service=True, on_request=say)
-    previous = signal.signal(signal.SIGTERM, lambda *_: stage.released.set())
-    code = ExitCode.OK
-    try:
-        stage.connect()
-        homing = "; not homed" if stage.needs_homing else ""
-        say(
-            f"serving {settings.port} ({stage.firmware or settings.kind}; "
-            f"{stage.found_state or 'state unknown'}{homing}) on {stage.lock.socket}; Ctrl-C or "
-            f"zcam stage {args.profile} release to stop"
-        )
-        _watch(stage, say)
-    except KeyboardInterrupt:
-        code = ExitCode.INTERRUPTED
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        stage.close()
-    say(f"released {settings.port}")
-    return code
-
-
-def _watch(stage: Any, say: Callable[[str], None]) -> None:
-    """Serve until released, reading between requests what the controller sends unasked: a
-    reset (a brown-out, a DTR toggle, another program's ctrl-x) is said at once, and the stage
-    is then unhomed until homed again."""
-    trouble = ""
-    while not stage.released.wait(0.2):
-        try:
-            lost = stage.watch()
-        except StageError as exc:
-            if str(exc) != trouble:
-                trouble = str(exc)
-                say(trouble)
-            continue
-        trouble = ""
-        if lost:
-            say(
-                f"controller reset by itself: position lost, the stage is unhomed "
-                f"({stage.found_state or 'state unknown'}); home it again before moving"
-            )
+    interrupted = serve_stage(args.profile, say, name=args.profile)
+    return ExitCode.INTERRUPTED if interrupted else ExitCode.OK
 
 
 def _release(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    from zcam.rig.devices.ownership import holder
-    from zcam.rig.devices.service import request_release
+    from zcam.rig.workflows.stage import release_stage
 
-    port = profile.stage.port
-    owner = holder(port) if port != "sim" else None
-    if owner is None:
-        print(f"{port}: not held")
-        return 0
-    if not owner.service:
-        raise PortBusy(port, owner.describe())
-    request_release(port, owner)
-    deadline = time.monotonic() + RELEASE_WAIT_S
-    while holder(port) is not None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    print(f"{port}: released by {owner.describe()}")
+    print(release_stage(args.profile))
     return 0
 
 
-RELEASE_WAIT_S = 30.0
-"""How long `release` waits for the service to give the port back."""
-
-
-def _grbl_only(profile: Profile, stage: Any, command: str) -> Any:
-    driver = _driver(stage)
-    if not hasattr(driver, command):
-        raise InputError(
-            f"stage.kind: {profile.stage.kind!r} has no {command}; it is a GRBL command"
-        )
-    return driver
-
-
 def _unlock(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    with open_stage(profile) as stage:
-        _grbl_only(profile, stage, "unlock").unlock()
+    with _control(args) as control:
+        control.unlock()
         warning = "unlocked without homing: the position is not verified"
-        if not getattr(stage, "served", False):
+        if not control.served:
             warning += (
                 f"; it holds for this command only (the next one's connection trusts no "
                 f"position it has not seen homed): unlock through zcam stage {args.profile} "
                 "serve to move"
             )
-        _print(_report(profile, stage, _position(stage), warning=warning), args.json)
+        _print(control.status().report(warning=warning), args.json)
     return 0
 
 
 def _resume(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    with open_stage(profile) as stage:
-        _grbl_only(profile, stage, "resume").resume()
-        _print(_report(profile, stage, _position(stage)), args.json)
+    with _control(args) as control:
+        control.resume()
+        _print(control.status().report(), args.json)
     return 0
 
 
@@ -312,8 +133,8 @@ COMMANDS = (
     ("home", _home, "run the homing cycle"),
     ("move", _move, "move to a stage reading (mm) inside the soft limits"),
     ("stop", _stop, "stop motion with deceleration, keeping the position (from any state)"),
-    ("unlock", _unlock, "clear a GRBL alarm lock without homing ($X; position unverified)"),
-    ("resume", _resume, "end a GRBL feed hold (~), resuming any interrupted move"),
+    ("unlock", _unlock, "clear an alarm lock without homing (GRBL $X; position unverified)"),
+    ("resume", _resume, "end a feed hold (GRBL ~), resuming any interrupted move"),
     ("serve", _serve, "hold the port until Ctrl-C or release; other commands work through it"),
     ("release", _release, "end a running serve, giving the port back"),
 )

@@ -45,46 +45,71 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import math
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypedDict
+from typing import TYPE_CHECKING, Any
 
 from zcam.config.camera import CameraBlock, camera_backend
 from zcam.config.errors import InputError
-from zcam.config.optics import SensorSettings
+from zcam.config.optics import GeometrySettings, SensorSettings
 from zcam.config.profile import Profile
-from zcam.config.stage import GrblStage, StageSettings, ZaberStage
-from zcam.rig.devices.grbl import GrblStageDriver
+from zcam.config.stage import SerialStageBlock, StageBackend, StageBlock, stage_backend
 from zcam.rig.devices.ownership import is_owned_port
 from zcam.rig.devices.service import OwnedStage, ServiceStage, service_stage
-from zcam.rig.devices.stage import Stage, check_acquire_reference, check_sim_camera, not_homed
-from zcam.rig.devices.zaber import ZaberStageDriver
-from zcam.rig.errors import CameraError
+from zcam.rig.devices.stage import (
+    EmulatedController,
+    Stage,
+    StageBase,
+    check_acquire_reference,
+    check_sim_camera,
+    not_homed,
+)
+from zcam.rig.errors import CameraError, StageError
 
 if TYPE_CHECKING:
     from zcam.rig.devices.camera import Camera
     from zcam.sim.faults import Faults
-    from zcam.sim.grbl import GrblEmulator, GrblEmulatorSettings
     from zcam.sim.truth import Truth
-    from zcam.sim.zaber import ZaberEmulator
-
-StageDriver = GrblStageDriver | ZaberStageDriver
 
 
-def stage_driver(settings: StageSettings, port: str | None = None) -> StageDriver:
-    """The driver for a stage block, talking to `port` (default: the block's), unconnected."""
-    if isinstance(settings, GrblStage):
-        return GrblStageDriver(settings, port=port)
-    if isinstance(settings, ZaberStage):
-        return ZaberStageDriver(settings, port=port)
-    raise InputError(f"stage.kind: expected 'grbl' or 'zaber', got {settings.kind!r}")
+def _imported(kind: str, path: str, backend: StageBackend) -> Any:
+    """The object a registry entry names (`module:name`), imported now. A library that is not
+    installed is a `StageError` naming the extra to install."""
+    module_name, _, name = path.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if backend.sdk is None or missing != backend.sdk.split(".")[0]:
+            raise
+        raise StageError(
+            f"stage.kind {kind!r}",
+            "open",
+            detail=f"needs {backend.sdk}, which is not installed here: "
+            f"pip install 'zcam[{backend.extra}]'",
+        ) from None
+    return getattr(module, name)
+
+
+def stage_driver(
+    settings: StageBlock, port: str | None = None, geometry: GeometrySettings | None = None
+) -> StageBase:
+    """The driver its registered backend names for a stage block, unconnected: talking to
+    `port` (a serial backend; default: the block's), keeping the sensor
+    `geometry.min_safe_gap_mm` behind the mask when `geometry` is given."""
+    backend = stage_backend(settings.kind)
+    driver_class = _imported(settings.kind, backend.driver, backend)
+    options: dict[str, Any] = {"geometry": geometry}
+    if port is not None:
+        options["port"] = port
+    driver: StageBase = driver_class(settings, **options)
+    return driver
 
 
 def open_stage(
-    source: Profile | StageSettings,
+    source: Profile | StageBlock,
     *,
     faults: Faults | None = None,
     truth: Truth | None = None,
@@ -94,13 +119,14 @@ def open_stage(
 
     `faults`, `truth` and `time_scale` apply to the emulator only (`port = "sim"`); without
     them it uses the profile's `[sim]` block (its `stage_faults`, ideal mechanics, its time
-    scale).
+    scale). A stage of a profile keeps its sensor `geometry.min_safe_gap_mm` behind the mask.
     """
     settings = source.stage if isinstance(source, Profile) else source
+    geometry = source.geometry if isinstance(source, Profile) else None
     if not settings.is_sim:
-        if not is_owned_port(settings.port):
-            return stage_driver(settings)
-        return service_stage(settings) or OwnedStage(stage_driver(settings))
+        if not isinstance(settings, SerialStageBlock) or not is_owned_port(settings.port):
+            return stage_driver(settings, geometry=geometry)
+        return service_stage(settings) or OwnedStage(stage_driver(settings, geometry=geometry))
     sim = source.sim if isinstance(source, Profile) else None
     if time_scale is None:
         time_scale = sim.time_scale if sim is not None else 1.0
@@ -114,100 +140,35 @@ def open_stage(
         true_gap_mm = truth.true_gap_mm
     elif isinstance(source, Profile):
         true_gap_mm = source.geometry.gap_mm  # ideal mechanics: the carriage is the reading
-    return EmulatedStage(stage_driver(settings, port=emulator.port), emulator, true_gap_mm)
-
-
-class _Mechanics(TypedDict):
-    """The emulator settings both controllers share: timing and the sim truth's mechanics."""
-
-    time_scale: float
-    steps_error_rel: float
-    backlash_mm: float
+    driver = stage_driver(settings, port=emulator.port, geometry=geometry)
+    return EmulatedStage(driver, emulator, true_gap_mm)
 
 
 def _start_emulator(
-    settings: StageSettings, faults: Faults | None, truth: Truth | None, time_scale: float
-) -> GrblEmulator | ZaberEmulator:
-    mechanics: _Mechanics = {
-        "time_scale": time_scale,
-        "steps_error_rel": truth.steps_error_rel if truth is not None else 0.0,
-        "backlash_mm": truth.backlash_mm if truth is not None else 0.0,
-    }
-    emulator = stage_emulator(settings, faults, **mechanics)
+    settings: StageBlock, faults: Faults | None, truth: Truth | None, time_scale: float
+) -> EmulatedController:
+    emulator = stage_emulator(
+        settings,
+        faults,
+        time_scale=time_scale,
+        steps_error_rel=truth.steps_error_rel if truth is not None else 0.0,
+        backlash_mm=truth.backlash_mm if truth is not None else 0.0,
+    )
     emulator.start()
     return emulator
 
 
 def stage_emulator(
-    settings: StageSettings, faults: Faults | None = None, **extra: Any
-) -> GrblEmulator | ZaberEmulator:
-    """The controller a stage block describes, as an emulator (not started): GRBL with
-    `grbl_emulator_settings`, a Zaber with the block's address, resolution and rates and a
-    travel that covers the soft limits; `extra` goes to the emulator's settings (time scale,
-    mechanics, `auto_reset`). What `port = "sim"` and `zcam sim serve --profile` start."""
-    if isinstance(settings, GrblStage):
-        from zcam.sim.grbl import GrblEmulator
+    settings: StageBlock, faults: Faults | None = None, **options: Any
+) -> EmulatedController:
+    """The controller a stage block describes, as the emulator its registered backend names
+    (not started; `sim.emulators`); `options` go to the emulator's settings (time scale,
+    mechanics, `auto_reset`). What `port = "sim"` and `zcam sim serve --profile` start. A
+    backend without an emulator is refused (InputError) listing those with one."""
+    from zcam.sim.emulators import emulator_function
 
-        return GrblEmulator(grbl_emulator_settings(settings, **extra), faults)
-    from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
-
-    zaber_config = ZaberEmulatorSettings(
-        address=settings.address,
-        microstep_mm=1.0 / settings.microsteps_per_mm,
-        max_speed_mm_s=settings.max_speed_mm_s,
-        accel_mm_s2=settings.accel_mm_s2,
-        travel_mm=max(20.0, settings.soft_limits_mm[1] + 1.0),
-        **extra,
-    )
-    return ZaberEmulator(zaber_config, faults)
-
-
-SIM_GRBL_SETTINGS: dict[int, float] = {20: 1.0, 21: 1.0, 22: 1.0}
-"""The simulated bench rig's controller: soft limits, hard limits and homing enabled."""
-
-
-def grbl_emulator_settings(
-    settings: GrblStage,
-    *,
-    time_scale: float = 1.0,
-    steps_error_rel: float = 0.0,
-    backlash_mm: float = 0.0,
-    **extra: Any,
-) -> GrblEmulatorSettings:
-    """The emulated GRBL controller of a stage block: the simulated bench rig's `$` settings
-    (`SIM_GRBL_SETTINGS`), the block's rates, steps per mm, homing direction and pull-off, a
-    travel (`$13x`) whose workspace covers the soft limits, then the block's own
-    `controller_settings`. Homing leaves the motor at the home reading scaled by the steps
-    error, so the carriage is at 0 at stage reading 0 (where sim.truth's D0 is the gap); a
-    stage without homing (`homing = "none"`, no soft limits either) powers up with the carriage
-    there. `extra` goes to `GrblEmulatorSettings` (`auto_reset`, `boot_s`, …)."""
-    from zcam.sim.grbl import GrblEmulatorSettings
-
-    axis = settings.axis_index
-    low, high = settings.soft_limits_mm
-    far_mm = low if settings.home_sign > 0 else high
-    travel_mm = max(20.0, math.ceil(abs(settings.switch_reading_mm - far_mm)) + 1.0)
-    if not settings.homes:
-        extra.setdefault("power_on_carriage_mm", 0.0)
-    overrides = (
-        (SIM_GRBL_SETTINGS if settings.homes else {21: 1.0})
-        | {
-            110 + axis: settings.max_speed_mm_s * 60.0,
-            120 + axis: settings.accel_mm_s2,
-            130 + axis: travel_mm,
-        }
-        | settings.derived_controller_settings()
-        | settings.controller_settings_by_number()
-    )
-    return GrblEmulatorSettings(
-        stage_axis=settings.axis,
-        overrides=overrides,
-        time_scale=time_scale,
-        steps_error_rel=steps_error_rel,
-        backlash_mm=backlash_mm,
-        home_motor_mm=settings.home_reading_mm * (1.0 + steps_error_rel),
-        **extra,
-    )
+    emulator: EmulatedController = emulator_function(settings.kind)(settings, faults, **options)
+    return emulator
 
 
 class EmulatedStage:
@@ -215,8 +176,8 @@ class EmulatedStage:
 
     def __init__(
         self,
-        driver: StageDriver,
-        emulator: Any,
+        driver: StageBase,
+        emulator: EmulatedController,
         true_gap_mm: Callable[[float], float] | None = None,
     ) -> None:
         self.driver = driver
@@ -279,7 +240,7 @@ class EmulatedStage:
                 record_true_gap(self.name, self.emulator.carriage_span_mm(), gap_mm)
 
 
-OpenedStage = StageDriver | EmulatedStage | OwnedStage | ServiceStage
+OpenedStage = StageBase | EmulatedStage | OwnedStage | ServiceStage
 """What `open_stage` returns: a driver (a URL port), an owned port's driver, a port-owning
 service's client, or a driver with its emulator; a context manager."""
 
@@ -339,7 +300,7 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
     controller loses its position whenever its port opens (as an Arduino does), so a simulated
     stage is homed whenever its driver says it needs to be; a bench stage only when asked.
     """
-    check_sim_camera(profile.camera.kind, profile.stage.port)
+    check_sim_camera(profile.camera.kind, profile.stage)
     check_acquire_reference(profile.stage)
     renders_at_stage = camera_backend(profile.camera.kind).renders_at_stage
     if profile.stage.is_sim and renders_at_stage:

@@ -69,15 +69,17 @@ from __future__ import annotations
 
 import logging
 import re
-import threading
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import TypeVar
 
+from zcam.config.optics import GeometrySettings
+from zcam.config.stage import GRBL_READBACK_MM, round_half_away
 from zcam.config.stage import GrblStage as GrblSettings
-from zcam.config.stage import round_half_away
-from zcam.rig.devices.stage import check_homing_move, check_soft_limits
+from zcam.rig.devices.stage import Reached, StageBase
 from zcam.rig.devices.timing import move_duration_s
 from zcam.rig.devices.transport import SerialTransport, TransportClosed
 from zcam.rig.errors import (
@@ -91,6 +93,8 @@ from zcam.rig.errors import (
 )
 
 log = logging.getLogger(__name__)
+
+_T = TypeVar("_T")
 
 SUPPORTED_VERSION = "1.1"
 STATUS_QUERY = b"?"
@@ -351,14 +355,23 @@ class MachineMap:
         return self.home_reading_mm + steps / self.steps_per_mm
 
 
-class GrblStageDriver:
-    """The Stage (rig.stage) for one axis of a GRBL 1.1 controller."""
+class GrblStageDriver(StageBase):
+    """The Stage (rig.stage) for one axis of a GRBL 1.1 controller: its wire protocol below a
+    `StageBase`, which checks the rules."""
 
-    def __init__(self, settings: GrblSettings, port: str | None = None, name: str = "") -> None:
-        self.settings = settings
+    HOME_COMMAND = "$H"
+    HOMING_HINT = "check $23, $27 and the firmware's homing options"
+    settings: GrblSettings
+
+    def __init__(
+        self,
+        settings: GrblSettings,
+        port: str | None = None,
+        name: str = "",
+        geometry: GeometrySettings | None = None,
+    ) -> None:
         self.port = port or settings.port
-        self.name = name or f"grbl:{self.port}"
-        self.soft_limits_mm = settings.soft_limits_mm
+        super().__init__(settings, name or f"grbl:{self.port}", geometry)
         self.axis_index = "XYZ".index(settings.axis)
         self.transport = SerialTransport(self.port, settings.baudrate)
         self.controller_settings: dict[int, float] = {}
@@ -366,23 +379,16 @@ class GrblStageDriver:
         self.build_options = ""
         self.modal: tuple[str, ...] = ()
         self.alarm_code: int | None = None
-        self.found_state = ""
-        self.state_note = ""
         self._firmware = ""
         self._banner = ""
         self._identified = False
         self._alarm_lock = False
-        self._position_lost = False
-        self._homed = False
-        self._unverified = False
         self._expect_reset = False
         self._after_banner = False
         self._overrides_reset = False
         self.overrides: tuple[int, ...] | None = None
-        self.reset_on_connect = False  # its banner came during connect (an Arduino's does)
         self._dirty = False
         self._marker = 0
-        self._stop_requested = threading.Event()
         self._last_position_mm: float | None = None
         self._wco_mm: tuple[float, ...] | None = None
         self._map: MachineMap | None = None
@@ -394,42 +400,18 @@ class GrblStageDriver:
         """Banner and build info, e.g. `Grbl 1.1h ['$' for help]; VER:1.1h.20190830:; OPT:…`."""
         return self._firmware
 
-    @property
-    def needs_homing(self) -> bool:
-        """True while moves are refused for want of a reference: with a homing cycle, until
-        this driver has seen one since the controller's last reset (or `unlock()`); in either
-        mode after a reset mid-session or an alarm, until `home()` or `unlock()`."""
-        if self._position_lost or self.alarm_code is not None or self._alarm_lock:
-            return True
-        return self.settings.homes and not (self._homed or self._unverified)
-
-    @property
-    def reference(self) -> str:
-        """What a reading is relative to (rig.devices.stage.REFERENCES): `homed` (a homing
-        cycle since the controller's last reset), `unverified` (unlocked with `$X`),
-        `power-up` (no homing: the carriage at the controller's last power-up or reset) or
-        `none` (moves refused)."""
-        if self.needs_homing:
-            return "none"
-        if not self.settings.homes:
-            return "power-up"
-        return "homed" if self._homed else "unverified"
+    def _locked(self) -> bool:
+        """An alarm, or the alarm lock after a reset, refuses moves until home() or unlock()."""
+        return self.alarm_code is not None or self._alarm_lock
 
     @property
     def identified(self) -> bool:
         """Whether the firmware, settings and startup lines have been read (and checked)."""
         return self._identified
 
-    def __enter__(self) -> GrblStageDriver:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     # connection
 
-    def connect(self) -> None:
+    def _do_connect(self) -> None:
         """Open the port, find out the controller's state with `?`, identify it when it is idle
         or in alarm, and check its settings against the profile."""
         try:
@@ -439,20 +421,19 @@ class GrblStageDriver:
         with self.transport.lock:
             self._banner, self._identified, self._map = "", False, None
             self.alarm_code, self._alarm_lock = None, False
-            self._position_lost, self._homed, self._unverified = False, False, False
             self._overrides_reset, self.overrides, self._wco_mm = False, None, None
             self._connect_once()
 
-    def _retry_transient(self, what: str, attempt: Callable[[], None]) -> None:
+    def _retry_transient(self, what: str, attempt: Callable[[], _T]) -> _T:
         for tries_left in range(TRANSIENT_RETRIES, -1, -1):
             try:
-                attempt()
-                return
+                return attempt()
             except (StageTimeout, StageRejected) as exc:
                 if tries_left == 0 or not _transient(exc):
                     raise
                 self._dirty = True
                 log.warning("%s: %s failed (%s); retrying", self.name, what, exc)
+        raise AssertionError("unreachable: the last try re-raises")
 
     def _connect_once(self) -> None:
         status = self._probe("connect", self.settings.connect_timeout_s)
@@ -609,8 +590,7 @@ class GrblStageDriver:
             home_reading - home_mpos, steps, home_reading, workspace if limited else None
         )
 
-    def close(self) -> None:
-        """Release the port. Safe to call twice."""
+    def _do_close(self) -> None:
         self.transport.close()
 
     def notice_unasked(self) -> bool:
@@ -644,35 +624,42 @@ class GrblStageDriver:
 
     # motion
 
-    def move_to(self, position_mm: float, settle_s: float = 0.0) -> float:
-        """Move to an absolute reading inside the soft limits; return the read-back (mm)."""
-        check_soft_limits(self.name, "move", position_mm, self.soft_limits_mm)
-        self._refuse_while_stopping("move")
-        with self.transport.lock:
-            machine = self._ready("move")
-            target_mm = machine.quantize_mm(position_mm)
-            mpos_mm = machine.mpos_mm(target_mm)
-            decimals = 4 if machine.steps_per_mm <= 5000 else 5
-            feed = self._max_speed_mm_s * 60
-            command = f"G21 G90 G53 G1 {self.settings.axis}{mpos_mm:.{decimals}f} F{feed:.1f}"
-            self._check_workspace(command, mpos_mm, machine)
-            self._reset_overrides(command)
-            start_mm = self._last_position_mm
-            if start_mm is None:
-                start_mm = self._reading(self._status(command))
-            motion_s = move_duration_s(
-                target_mm - start_mm, self._max_speed_mm_s, self._accel_mm_s2
-            )
-            try:
-                self._command(command, self.settings.reply_timeout_s)
-                self._command("G4 P0", motion_s + self.settings.timeout_margin_s)
-            except StageTimeout as exc:
-                raise self._stopped_after_timeout(command, exc) from exc
-            readback_mm = self._settled_position(command, target_mm)
-            self.found_state, self.state_note = "Idle", ""
-        if settle_s > 0:
-            time.sleep(settle_s)
-        return readback_mm
+    def _motion_lock(self) -> AbstractContextManager[object]:
+        """A move holds the port until it ends (the stop's real-time bytes still go out)."""
+        return self.transport.lock
+
+    def _ready_for_motion(self, command: str) -> None:
+        """Input that arrived meanwhile (a banner among it) counts before a move; a controller
+        busy since before this connection is identified once idle (or refused), and check
+        mode refused."""
+        self._drain(command)
+        if self._position_lost or self._locked():
+            return  # the base refuses it as unhomed
+        self._ensure_identified(command)
+        if self.found_state == "Check":
+            raise StageRejected(self.name, command, "<Check>", STATE_NOTES["Check"])
+
+    def _do_move_to(self, target_mm: float) -> Reached:
+        machine = self._require_map()
+        target_mm = machine.quantize_mm(target_mm)
+        mpos_mm = machine.mpos_mm(target_mm)
+        decimals = 4 if machine.steps_per_mm <= 5000 else 5
+        feed = self._max_speed_mm_s * 60
+        command = f"G21 G90 G53 G1 {self.settings.axis}{mpos_mm:.{decimals}f} F{feed:.1f}"
+        self._check_workspace(command, mpos_mm, machine)
+        self._reset_overrides(command)
+        start_mm = self._last_position_mm
+        if start_mm is None:
+            start_mm = self._reading(self._status(command))
+        motion_s = move_duration_s(target_mm - start_mm, self._max_speed_mm_s, self._accel_mm_s2)
+        try:
+            self._command(command, self.settings.reply_timeout_s)
+            self._command("G4 P0", motion_s + self.settings.timeout_margin_s)
+        except StageTimeout as exc:
+            raise self._stopped_after_timeout(command, exc) from exc
+        reached = self._settled_position(command, target_mm)
+        self.found_state, self.state_note = "Idle", ""
+        return reached
 
     def _reset_overrides(self, command: str) -> None:
         """Feed and rapid overrides back to 100 % (real-time bytes) before the first move and
@@ -730,7 +717,9 @@ class GrblStageDriver:
                 "stage.home_position_mm and the controller's travel",
             )
 
-    def _settled_position(self, command: str, target_mm: float) -> float:
+    def _settled_position(self, command: str, target_mm: float) -> Reached:
+        """Where the move ended: Idle, at the read-back (within half the report's last digit,
+        which the base adds to the tolerance)."""
         status = self._status(command)
         readback_mm = self._reading(status)
         self._last_position_mm = readback_mm
@@ -738,23 +727,19 @@ class GrblStageDriver:
             raise StageRejected(
                 self.name, command, f"<{status.state}>", "motion did not end in Idle"
             )
-        report_mm = (0.0001 * MM_PER_INCH if status.inches else 0.001) / 2
-        tolerance_mm = self.settings.position_tolerance_mm + report_mm
-        if abs(readback_mm - target_mm) > tolerance_mm:
-            raise StageAlarm(
-                self.name,
-                command,
-                f"MPos {self._require_map().mpos_mm(readback_mm):.4f}",
-                f"read back {readback_mm:.4f} mm, commanded {target_mm:.4f} mm "
-                f"(tolerance {self.settings.position_tolerance_mm} mm)",
-            )
-        return readback_mm
+        return Reached(
+            readback_mm,
+            target_mm,
+            resolution_mm=(0.0001 * MM_PER_INCH if status.inches else GRBL_READBACK_MM) / 2,
+            command=command,
+            device_position=f"MPos {self._require_map().mpos_mm(readback_mm):.4f}",
+        )
 
     def quantize_mm(self, position_mm: float) -> float:
         """The reading a move to `position_mm` ends at: whole steps from home."""
         return self._require_map().quantize_mm(position_mm)
 
-    def position(self) -> float:
+    def _do_position(self) -> float:
         """The stage reading (mm): the controller's machine position plus the offset."""
         with self.transport.lock:
             self._ensure_identified("?")
@@ -767,44 +752,28 @@ class GrblStageDriver:
         with self.transport.lock:
             return self._status("?").state
 
-    def home(self) -> None:
-        """Run `$H` and wait for it (checked first: the cycle must not cross the soft limits);
-        clears a reset or alarm condition. Refused for a stage without homing."""
-        if not self.settings.homes:
-            raise StageRejected(
-                self.name,
-                "$H",
-                detail='stage.homing = "none": this stage has no homing cycle (its readings are '
-                "relative to the carriage at the controller's last power-up or reset)",
-            )
-        self._refuse_while_stopping("$H")
-        with self.transport.lock:
-            self._prepare_for_line("$H")
-            s = self.controller_settings
-            negative = bool(int(s.get(23, 0)) & (1 << self.axis_index))
-            check_homing_move(self.name, "$H", self.settings, direction=-1 if negative else 1)
-            self._retry_transient("homing", self._home_once)
+    def _prepare_homing(self) -> int:
+        """A controller that cannot take `$H` now is reset or refused (`_prepare_for_line`);
+        it then homes the way its `$23` says."""
+        self._prepare_for_line("$H")
+        negative = bool(int(self.controller_settings.get(23, 0)) & (1 << self.axis_index))
+        return -1 if negative else 1
 
-    def _home_once(self) -> None:
+    def _do_home(self) -> Reached:
+        """Run `$H` and wait for it (transient faults retried); clears a reset or alarm."""
+        return self._retry_transient("homing", self._home_once)
+
+    def _home_once(self) -> Reached:
         self._homed = False
         self._command("$H", self._homing_timeout_s())
         self._position_lost = False
         self.alarm_code = None
         self._alarm_lock = False
         self.found_state, self.state_note = "Idle", ""
-        machine = self._require_map()
         status = self._status("$H")
         reading_mm = self._reading(status)
-        if abs(reading_mm - machine.home_reading_mm) > self.settings.position_tolerance_mm:
-            raise StageAlarm(
-                self.name,
-                "$H",
-                status.fields.get("MPos", ""),
-                f"homing ended at reading {reading_mm:.4f} mm, not at home_position_mm "
-                f"{machine.home_reading_mm} mm: check $23, $27 and the firmware's homing options",
-            )
-        self._homed, self._unverified = True, False
         self._last_position_mm = reading_mm
+        return Reached(reading_mm, command="$H", device_position=status.fields.get("MPos", ""))
 
     def unlock(self) -> None:
         """Send `$X` (the user's explicit decision): clear the alarm without homing. The
@@ -812,10 +781,9 @@ class GrblStageDriver:
         with self.transport.lock:
             self._prepare_for_line("$X")
             self._command("$X", self.settings.reply_timeout_s)
-            self._position_lost = False
+            self._unlock_unverified()
             self.alarm_code = None
             self._alarm_lock = False
-            self._unverified = not self._homed
             self._last_position_mm = None
             self.found_state, self.state_note = "Idle", ""
         log.warning("%s: unlocked without homing ($X): the position is not verified", self.name)
@@ -841,17 +809,15 @@ class GrblStageDriver:
                 self.state_note = STATE_NOTES.get(status.state, "")
             return status.state
 
-    def stop(self) -> None:
+    def _do_stop(self) -> None:
         """Stop motion with deceleration, keeping the position, from any state: feed hold at
         once, wait for the hold to complete, then flush what remains (a soft reset once the
         machine is at rest, which raises no alarm; or `~` when the hold found it idle)."""
-        self._stop_requested.set()
         try:
             self._write(FEED_HOLD, "!")
             with self.transport.lock:
                 self._settle_hold()
         finally:
-            self._stop_requested.clear()
             self._last_position_mm = None
             self._dirty = True
 
@@ -908,66 +874,49 @@ class GrblStageDriver:
                 "reset (position not guaranteed): home again",
             )
 
-    def emergency_stop(self) -> None:
+    def _do_emergency_stop(self) -> None:
         """Soft reset at once: motion halts without deceleration; position must be re-homed."""
-        self._stop_requested.set()
         self._expect_reset = True  # before the byte: a reader holding the port may see the banner
-        try:
-            self._write(SOFT_RESET, "ctrl-x")
-            with self.transport.lock:
-                self._await_banner("ctrl-x")
-                self._position_lost, self._homed, self._unverified = True, False, False
-                self._last_position_mm = None
-        finally:
-            self._stop_requested.clear()
+        self._write(SOFT_RESET, "ctrl-x")
+        with self.transport.lock:
+            self._await_banner("ctrl-x")
+            self._lose_position()
+            self._last_position_mm = None
 
     # helpers
 
-    def _refuse_while_stopping(self, command: str) -> None:
-        """A move or homing that starts while a stop (from another thread) is under way ends
-        at once, as it would have had it started a moment earlier: `stop` clears its flag only
-        once the hold is complete, so the flag is never cleared under a stop's feet and a
-        motion command never goes to a held controller to wait there for its timeout."""
-        if self._stop_requested.is_set():
-            self._dirty = True
-            raise StageError(self.name, command, detail="interrupted by stop()")
+    def _interrupted(self) -> None:
+        self._dirty = True  # a line may be pending: resynchronise before the next one
 
-    def _ready(self, command: str) -> MachineMap:
-        """Refuse (without sending) a move the controller's state does not allow, or one from
-        a position no homing cycle has referenced since the controller's last reset (input
-        that arrived meanwhile, a banner among it, counts first)."""
-        self._drain(command)
+    def _unhomed_error(self, command: str) -> StageError:
+        """Why a move is refused, without sending it: a reset that lost the position, an
+        alarm, or no homing cycle that this connection saw since the controller's last reset."""
         if self._position_lost:
-            raise StageDisconnected(
+            return StageDisconnected(
                 self.name,
                 command,
                 detail="controller reset and lost its position; home() or unlock() first",
             )
-        if self.alarm_code is not None or self._alarm_lock:
+        if self._locked():
             meaning = (
                 alarm_message(self.alarm_code)
                 if self.alarm_code is not None
                 else "locked since before this connection"
             )
             code = f"ALARM:{self.alarm_code}" if self.alarm_code is not None else "Alarm"
-            raise StageAlarm(
+            return StageAlarm(
                 self.name,
                 command,
                 code,
                 f"controller in alarm ({meaning}); home() or unlock() first",
             )
-        self._ensure_identified(command)
-        if self.found_state == "Check":
-            raise StageRejected(self.name, command, "<Check>", STATE_NOTES["Check"])
-        if self.settings.homes and not (self._homed or self._unverified):
-            raise StageNotHomed(
-                self.name,
-                command,
-                detail="not homed: this connection has seen no homing cycle since the "
-                "controller's last reset (MPos restarts at 0 wherever the carriage is); home() "
-                "first, or unlock() to move unverified",
-            )
-        return self._require_map()
+        return StageNotHomed(
+            self.name,
+            command,
+            detail="not homed: this connection has seen no homing cycle since the "
+            "controller's last reset (MPos restarts at 0 wherever the carriage is); home() "
+            "first, or unlock() to move unverified",
+        )
 
     def _ensure_identified(self, command: str) -> None:
         """Identify a controller that was busy on connect, once it is idle (or refuse)."""
@@ -1083,9 +1032,8 @@ class GrblStageDriver:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
-            if self._stop_requested.is_set() and command not in _STOP_COMMANDS:
-                self._dirty = True
-                raise StageError(self.name, command, detail="interrupted by stop()")
+            if command not in _STOP_COMMANDS:
+                self._check_stop(command)
             try:
                 line = self.transport.read_line(min(remaining, _READ_SLICE_S))
             except TransportClosed as exc:
@@ -1128,7 +1076,7 @@ class GrblStageDriver:
         """A reset that the driver did not cause: the position is lost. When a line of the
         driver's is pending, the reset controller may have taken it as a motion from its new
         zero, so it is soft-reset at once; a status query or a stop just notes it."""
-        self._position_lost, self._homed, self._unverified = True, False, False
+        self._lose_position()
         self._dirty, self._last_position_mm, self._wco_mm = True, None, None
         self._overrides_reset = False
         self._after_banner = reply.kind is ReplyKind.BANNER  # its alarm-lock message may follow

@@ -46,7 +46,7 @@ from collections.abc import Callable
 from typing import Any
 
 from zcam.config.errors import InputError
-from zcam.config.stage import StageSettings
+from zcam.config.stage import Capability, SerialStageBlock, lacks, stage_backend
 from zcam.rig import errors
 from zcam.rig.devices.ownership import Holder, PortLock, command_line, holder
 from zcam.rig.devices.stage import check_homing_move, check_soft_limits
@@ -123,7 +123,7 @@ class OwnedStage:
         on_request: Callable[[str], None] | None = None,
     ) -> None:
         self.driver = driver
-        self.settings: StageSettings = driver.settings
+        self.settings: SerialStageBlock = driver.settings
         self.name: str = driver.name
         self.soft_limits_mm: tuple[float, float] = driver.soft_limits_mm
         self.lock = PortLock(driver.port, service=service)
@@ -236,23 +236,26 @@ class OwnedStage:
         """Between requests, let the driver read what the controller sent unasked (a reset's
         banner marks the stage unhomed at once, not at the next request); True when the stage
         lost its reference meanwhile."""
-        notice = getattr(self.driver, "notice_unasked", None)
-        if notice is None or not self._busy.acquire(blocking=False):
+        if not stage_backend(self.settings.kind).offers(Capability.NOTICE_UNASKED):
+            return False
+        if not self._busy.acquire(blocking=False):
             return False
         try:
-            return bool(notice())
+            return bool(self.driver.notice_unasked())
         finally:
             self._busy.release()
 
     def _driver_op(self, name: str) -> Callable[[], Any]:
-        method = getattr(self.driver, name, None)
-        if method is None:
-            kind = self.settings.kind
+        """The driver's method for a capability its backend offers, else its refusal."""
+        kind = self.settings.kind
+        capability = Capability(name) if name in set(Capability) else None
+        if capability is not None and not stage_backend(kind).offers(capability):
 
             def refuse() -> None:
-                raise InputError(f"stage.kind: {kind!r} has no {name}; it is a GRBL command")
+                raise lacks(kind, capability)
 
             return refuse
+        method: Callable[[], Any] = getattr(self.driver, name)
         return method
 
     # stops from other commands
@@ -499,7 +502,7 @@ class ServiceStage:
 
     served = True
 
-    def __init__(self, settings: StageSettings, owner: Holder) -> None:
+    def __init__(self, settings: SerialStageBlock, owner: Holder) -> None:
         self.settings = settings
         self.port = settings.port
         self.owner = owner
@@ -590,7 +593,7 @@ class ServiceStage:
         self._call("emergency_stop")
 
 
-def service_stage(settings: StageSettings) -> ServiceStage | None:
+def service_stage(settings: SerialStageBlock) -> ServiceStage | None:
     """The service that owns this stage's port, or None when none does (PortBusy when an
     owner that is not a service holds it)."""
     owner = holder(settings.port)

@@ -33,11 +33,10 @@ from zcam.config.profile import Profile
 from zcam.config.sim import SimSettings
 from zcam.rig.devices.camera import CameraBase, FrameFormat, Grab
 from zcam.rig.devices.factory import EmulatedStage, OpenedStage, open_stage, stage_driver
+from zcam.rig.devices.stage import EmulatedController
 from zcam.rig.errors import CameraTimeout
 from zcam.sim.faults import Faults
-from zcam.sim.grbl import GrblEmulator
 from zcam.sim.truth import Truth, truth_from_settings
-from zcam.sim.zaber import ZaberEmulator
 
 if TYPE_CHECKING:
     from zcam.sim.camera import VirtualCamera
@@ -180,7 +179,7 @@ def camera_at_reading(
 def open_sim_rig(
     profile: Profile,
     faults: Faults | None = None,
-    emulator: GrblEmulator | ZaberEmulator | None = None,
+    emulator: EmulatedController | None = None,
 ) -> Iterator[SimRig]:
     """The profile's simulated rig, stage not yet connected; closed (and stopped) on exit.
 
@@ -194,11 +193,12 @@ def open_sim_rig(
         emulated = open_stage(profile, faults=faults, truth=truth)
         if not isinstance(emulated, EmulatedStage):
             raise InputError(
-                f"stage.port: the simulated rig needs port = 'sim', got {profile.stage.port!r}"
+                f"stage.port: the simulated rig needs port = 'sim', got the stage of "
+                f"{profile.stage.device_label}"
             )
         stage, carriage_mm = emulated, emulated.carriage_mm
     else:
-        stage = stage_driver(profile.stage, port=emulator.port)
+        stage = stage_driver(profile.stage, port=emulator.port, geometry=profile.geometry)
         carriage_mm = emulator.carriage_mm
     from zcam.sim.camera import VirtualCamera
 

@@ -44,12 +44,12 @@ from __future__ import annotations
 
 import logging
 import re
-import threading
 import time
 from dataclasses import dataclass
 
+from zcam.config.optics import GeometrySettings
 from zcam.config.stage import ZaberStage as ZaberSettings
-from zcam.rig.devices.stage import check_homing_move, check_soft_limits
+from zcam.rig.devices.stage import Reached, StageBase
 from zcam.rig.devices.timing import move_duration_s
 from zcam.rig.devices.transport import SerialTransport, TransportClosed
 from zcam.rig.errors import (
@@ -179,20 +179,26 @@ def _check_checksum(body: str, check: str) -> None:
         raise ZaberReplyError(f"checksum mismatch in {body!r}:{check}")
 
 
-class ZaberStageDriver:
-    """The Stage (rig.stage) for one axis of a Zaber device."""
+class ZaberStageDriver(StageBase):
+    """The Stage (rig.stage) for one axis of a Zaber device: its wire protocol below a
+    `StageBase`, which checks the rules."""
 
-    def __init__(self, settings: ZaberSettings, port: str | None = None, name: str = "") -> None:
-        self.settings = settings
+    HOMING_HINT = "check the device's limit.home settings"
+    settings: ZaberSettings
+
+    def __init__(
+        self,
+        settings: ZaberSettings,
+        port: str | None = None,
+        name: str = "",
+        geometry: GeometrySettings | None = None,
+    ) -> None:
         self.port = port or settings.port
-        self.name = name or f"zaber:{self.port}/{settings.address}/{settings.axis_number}"
-        self.soft_limits_mm = settings.soft_limits_mm
+        name = name or f"zaber:{self.port}/{settings.address}/{settings.axis_number}"
+        super().__init__(settings, name, geometry)
         self.transport = SerialTransport(self.port, settings.baudrate)
         self.warnings: frozenset[str] = frozenset()
-        self.homed = False
         self._firmware = ""
-        self._position_lost = False
-        self._stop_requested = threading.Event()
         self._next_id = 0
         self._max_speed_mm_s = settings.max_speed_mm_s
         self._accel_mm_s2 = settings.accel_mm_s2
@@ -202,29 +208,14 @@ class ZaberStageDriver:
         """Device id and firmware version, e.g. `Zaber device 30222 firmware 7.15`."""
         return self._firmware
 
-    def __enter__(self) -> ZaberStageDriver:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def needs_homing(self) -> bool:
-        """True while absolute moves are refused: not homed (and not allowed), or reset."""
-        return self._position_lost or not (self.homed or self.settings.allow_unhomed)
-
-    @property
-    def reference(self) -> str:
-        """What a reading is relative to (rig.devices.stage.REFERENCES): `homed` (the device
-        has its reference), `power-up` (WR, moves allowed by `allow_unhomed`), `none`."""
-        if self.needs_homing:
-            return "none"
-        return "homed" if self.homed else "power-up"
+    def _requires_reference(self) -> bool:
+        """Absolute moves need the device's reference (no `WR`), unless `allow_unhomed`:
+        readings are then relative to the carriage at the device's power-up."""
+        return not self.settings.allow_unhomed
 
     # connection
 
-    def connect(self) -> None:
+    def _do_connect(self) -> None:
         """Open the port, identify the device, check the firmware, read warnings and speeds."""
         try:
             self.transport.open()
@@ -246,9 +237,9 @@ class ZaberStageDriver:
                 f"unsupported firmware: expected ASCII protocol >= {MIN_FIRMWARE}, got {version}",
             )
         self._read_warnings()
-        self.homed = NOT_HOMED not in self.warnings
+        self._homed = NOT_HOMED not in self.warnings
         self._read_motion_settings()
-        if not self.homed:
+        if not self._homed:
             log.debug("%s: stage not homed (WR); home() before absolute moves", self.name)
 
     def _read_warnings(self) -> None:
@@ -274,8 +265,7 @@ class ZaberStageDriver:
         except (StageRejected, ValueError):
             return None
 
-    def close(self) -> None:
-        """Release the port. Safe to call twice."""
+    def _do_close(self) -> None:
         self.transport.close()
 
     # motion
@@ -288,39 +278,27 @@ class ZaberStageDriver:
         """The reading in mm for a device position."""
         return float(microsteps) / self.settings.microsteps_per_mm
 
-    def move_to(self, position_mm: float, settle_s: float = 0.0) -> float:
-        """Move to an absolute reading inside the soft limits; return the read-back (mm)."""
-        check_soft_limits(
-            self.name, f"move abs ({position_mm} mm)", position_mm, self.soft_limits_mm
-        )
-        command = f"move abs {self.to_microsteps(position_mm)}"
-        self._check_usable(command)
-        self._refuse_while_stopping(command)
+    def _do_move_to(self, target_mm: float) -> Reached:
+        command = f"move abs {self.to_microsteps(target_mm)}"
         start_mm = self.position()
         self._request(command)
-        motion_s = move_duration_s(position_mm - start_mm, self._max_speed_mm_s, self._accel_mm_s2)
+        motion_s = move_duration_s(target_mm - start_mm, self._max_speed_mm_s, self._accel_mm_s2)
         readback_mm = self._wait_idle(command, motion_s + self.settings.timeout_margin_s)
-        if abs(readback_mm - position_mm) > self.settings.position_tolerance_mm:
-            raise StageAlarm(
-                self.name,
-                command,
-                f"pos {self.to_microsteps(readback_mm)}",
-                f"read back {readback_mm:.4f} mm, commanded {position_mm:.4f} mm "
-                f"(tolerance {self.settings.position_tolerance_mm} mm)",
-            )
-        if settle_s > 0:
-            time.sleep(settle_s)
-        return readback_mm
+        return Reached(
+            readback_mm,
+            command=command,
+            device_position=f"pos {self.to_microsteps(readback_mm)}",
+        )
 
-    def position(self) -> float:
+    def _do_position(self) -> float:
         """The device's position on the axis (mm)."""
         return self._position_of(self._request("get pos"), "get pos")
 
-    def home(self) -> None:
+    def _prepare_homing(self) -> int:
+        return HOME_DIRECTION
+
+    def _do_home(self) -> Reached:
         """Home the axis and wait for it; clears `WR` and a reset condition."""
-        check_homing_move(self.name, "home", self.settings, direction=HOME_DIRECTION)
-        self._refuse_while_stopping("home")
-        self.homed = False
         self._request("home")
         timeout_s = (
             move_duration_s(
@@ -332,66 +310,47 @@ class ZaberStageDriver:
         self._read_warnings()
         if NOT_HOMED in self.warnings:
             raise StageAlarm(self.name, "home", "WR", "homing ended without a reference position")
-        reading_mm = self.position()
-        if abs(reading_mm - self.settings.home_reading_mm) > self.settings.position_tolerance_mm:
-            raise StageAlarm(
-                self.name,
-                "home",
-                detail=f"homing ended at reading {reading_mm:.4f} mm, not at the home reading "
-                f"{self.settings.home_reading_mm} mm: check the device's limit.home settings",
-            )
-        self.homed = True
-        self._position_lost = False
+        return Reached(self.position(), command="home")
 
-    def stop(self) -> None:
+    def _do_stop(self) -> None:
         """Decelerate to a stop now, keeping the position."""
         self._halt("stop")
 
-    def emergency_stop(self) -> None:
+    def _do_emergency_stop(self) -> None:
         """Stop at once (`estop`), without deceleration."""
         self._halt("estop")
 
     def _halt(self, command: str) -> None:
-        self._stop_requested.set()
-        try:
-            with self.transport.lock:
-                self._request(command, check=False)
-                decel_s = self._max_speed_mm_s / self._accel_mm_s2
-                self._wait_idle(command, decel_s + self.settings.timeout_margin_s, stopping=True)
-        finally:
-            self._stop_requested.clear()
+        """Send a stop (under the stop flag, which the caller holds) and wait for rest."""
+        with self.transport.lock:
+            self._request(command, check=False)
+            decel_s = self._max_speed_mm_s / self._accel_mm_s2
+            self._wait_idle(command, decel_s + self.settings.timeout_margin_s, stopping=True)
 
     # helpers
 
-    def _refuse_while_stopping(self, command: str) -> None:
-        """A move or homing that starts while a stop is under way ends at once (the stop clears
-        its flag when it is done, never the move)."""
-        if self._stop_requested.is_set():
-            raise StageError(self.name, command, detail="interrupted by stop()")
-
-    def _check_usable(self, command: str) -> None:
+    def _unhomed_error(self, command: str) -> StageError:
         if self._position_lost:
-            raise StageDisconnected(
+            return StageDisconnected(
                 self.name,
                 command,
                 "WR",
                 "device reset and lost its reference position; home() first",
             )
-        if not self.homed and not self.settings.allow_unhomed:
-            raise StageRejected(
-                self.name,
-                command,
-                "WR",
-                "stage not homed (no reference position); home() first or set "
-                "stage.allow_unhomed = true",
-            )
+        return StageRejected(
+            self.name,
+            command,
+            "WR",
+            "stage not homed (no reference position); home() first or set "
+            "stage.allow_unhomed = true",
+        )
 
     def _wait_idle(self, command: str, timeout_s: float, stopping: bool = False) -> float:
         """Poll `get pos` until the axis is IDLE; return the position (mm)."""
         deadline = time.monotonic() + timeout_s
         while True:
-            if self._stop_requested.is_set() and not stopping:
-                raise StageError(self.name, command, detail="interrupted by stop()")
+            if not stopping:
+                self._check_stop(command)
             reply = self._request("get pos", checked_for=command, check=not stopping)
             position_mm = self._position_of(reply, command)
             if not reply.busy:
@@ -407,16 +366,16 @@ class ZaberStageDriver:
         """Stop an axis still moving past its deadline (decelerating); what happened, to add
         to the timeout's message."""
         try:
-            self._halt("stop")
+            with self._stopping():
+                self._halt("stop")
             return f"; stopped it (stop) at reading {self.position():.4f} mm"
         except StageError as exc:
             return f"; stopping it failed: {exc}"
 
     def _check_flags(self, command: str, reply: ZaberReply) -> None:
         flag = reply.warning
-        if flag == NOT_HOMED and self.homed:
-            self.homed = False
-            self._position_lost = True
+        if flag == NOT_HOMED and self._homed:
+            self._lose_position()
             stopped = ""
             if command.startswith(MOTION_COMMANDS):
                 self._request("stop", check=False)  # the device runs moves without a reference
