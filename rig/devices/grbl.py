@@ -114,6 +114,8 @@ _MOVING = ("Run", "Jog", "Home")
 _IDENTIFIABLE = ("Idle", "Alarm")  # $I and $N answer error:8 in any other state
 _RESETTING_ALARMS = (3, 6, 7, 8, 9, 10)  # the controller resets (banner) right after these
 _STOP_COMMANDS = ("!", "~", "ctrl-x")
+_UNINTERRUPTED = (*_STOP_COMMANDS, "?")  # a status query ends within its reply timeout, and a
+# stop waits for it rather than fail it (the virtual camera reads the position as it captures)
 _QUERIES = ("?", "!", "~", "ctrl-x", "probe", "watch")  # a reset seen here stops nothing
 _LOSSLESS_ALARMS = (2, 4, 5)  # soft limit, probe: GRBL keeps the machine position
 _WCO_REPORTS = 31  # GRBL sends WCO: at least every 30th report, even while busy
@@ -1032,7 +1034,7 @@ class GrblStageDriver(StageBase):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
-            if command not in _STOP_COMMANDS:
+            if command not in _UNINTERRUPTED:
                 self._check_stop(command)
             try:
                 line = self.transport.read_line(min(remaining, _READ_SLICE_S))
