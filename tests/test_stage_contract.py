@@ -1,19 +1,17 @@
-"""The stage contract, once for each driver: GRBL and Zaber, each on its emulator over a real pty.
+"""The stage contract (zcam.rig.devices.contract.stage), both tiers, for GRBL and Zaber, each on
+its emulator over a real pty, plus what the contract cannot say of a protocol.
 
-What every `rig.devices.stage.Stage` must do, whatever its wire protocol: identify itself on
-connect and refuse moves until homed; read zero after homing; return from `move_to` only when
-the controller is idle at the target; refuse a target outside the soft limits (or NaN) before
-sending a byte; report a lost reply as `StageTimeout`, a garbled one as `StageRejected`, a
-pulled cable as `StageDisconnected` and a stall as `StageAlarm`, each leaving the next command
-usable where the controller allows; stop a move from another thread, keeping the position; and,
-as the port's owner, refuse a second owner and stop through its control socket.
-
-The `stage_bench` fixture is parametrized over both drivers. Each `Bench` holds what the tests
-must know of one protocol: how to build its emulator and driver, how the emulator numbers the
-commands of connect, home and a move (fault injection counts lines from 1, see sim.faults),
-the exact wire text the faults hit, and the resolution of its readings. The protocol-specific
-behaviour (GRBL's alarm lock and `$X`, Zaber's warning flags, command formats, reply parsing)
-is tested in test_rig_grbl.py and test_rig_zaber.py.
+Each `Bench` holds what the tests must know of one protocol: how to build its emulator and
+driver, how the emulator numbers the commands of connect, home and a move (fault injection
+counts lines from 1, see sim.faults; the contract's fault checks connect, home and then move),
+the exact wire text the faults hit, and the resolution of its readings. `subject(bench)` is the
+contract's subject on a fresh emulator per check; its stop check runs on a slow one
+(`catchable`), so that the stop must catch the move. Beyond the contract: the firmware string
+and the refusal of an unhomed move, the wire text a lost or garbled reply hits, a move or
+homing started while a stop is under way, and the port's owner (a second owner refused, a stop
+through its control socket). The protocol-specific behaviour (GRBL's alarm lock and `$X`,
+Zaber's warning flags, command formats, reply parsing) is tested in test_rig_grbl.py and
+test_rig_zaber.py.
 """
 
 from __future__ import annotations
@@ -30,6 +28,13 @@ import pytest
 
 from zcam.config.stage import GrblStage, ZaberStage
 from zcam.rig.devices import ownership
+from zcam.rig.devices.contract import NotApplicable, Tier, run_checks
+from zcam.rig.devices.contract.stage import (
+    CHECKS,
+    StageFault,
+    StageRig,
+    StageSubject,
+)
 from zcam.rig.devices.grbl import GrblStageDriver
 from zcam.rig.devices.service import OwnedStage, request_stop
 from zcam.rig.devices.stage import Stage
@@ -37,9 +42,7 @@ from zcam.rig.devices.zaber import ZaberStageDriver
 from zcam.rig.errors import (
     PortBusy,
     StageAlarm,
-    StageDisconnected,
     StageError,
-    StageLimit,
     StageRejected,
     StageStopped,
     StageTimeout,
@@ -75,6 +78,7 @@ class Bench:
     reading_mm: float  # a reading is within this of the controller's true position
     placement_mm: float  # a finished move leaves the controller within this of the target
     stoppable: dict[str, float] = field(default_factory=dict)  # settings for a long move
+    faults: dict[StageFault, Faults] = field(default_factory=dict)  # each at the first move
 
 
 def grbl_command_lines(emulator: PtyDevice) -> list[str]:
@@ -133,6 +137,13 @@ BENCHES = {
         reading_mm=1e-3,
         placement_mm=1e-9,
         stoppable={"max_speed_mm_s": 1.0},
+        faults={
+            StageFault.DROPPED: Faults(drop_reply_to=13),
+            StageFault.CORRUPTED: Faults(corrupt_reply_to=12),
+            StageFault.DISCONNECTED: Faults(disconnect_after=12),
+            StageFault.STALLED: Faults(stall_on_move=1),
+            StageFault.RESET: Faults(reset_at=12),
+        },
     ),
     # connect sends 1-5 (deviceid, version, warnings, maxspeed, accel), home 6-9 (home, one
     # poll, warnings, get pos), each instant move three (get pos, move abs, one poll).
@@ -154,6 +165,13 @@ BENCHES = {
         time_scale=1e-6,
         reading_mm=MICROSTEP_MM / 2 + 1e-12,  # `get pos` rounds to the microstep
         placement_mm=MICROSTEP_MM / 2 + 1e-12,  # `move abs` rounds the target likewise
+        faults={
+            StageFault.DROPPED: Faults(drop_reply_to=11),
+            StageFault.CORRUPTED: Faults(corrupt_reply_to=11),
+            StageFault.DISCONNECTED: Faults(disconnect_after=11),
+            StageFault.STALLED: Faults(stall_on_move=1),
+            StageFault.RESET: Faults(reset_at=11),
+        },
     ),
 }
 
@@ -163,6 +181,71 @@ def controller_idle(emulator: PtyDevice) -> bool:
     if isinstance(emulator, GrblEmulator):
         return emulator.state() == "Idle"
     return "BUSY" not in emulator.sent.decode().splitlines()[-1]  # the last reply sent
+
+
+def subject(
+    bench: Bench,
+    *,
+    catchable: bool = False,
+    time_scale: float | None = None,
+    faults: Faults | None = None,
+    emulators: list[PtyDevice] | None = None,
+    **settings: Any,
+) -> StageSubject:
+    """The contract's subject: the bench's driver on a fresh emulator for every check (with
+    `faults` for every one, and each emulator kept in `emulators` when given)."""
+    profile = bench.settings.model_copy(update=settings)
+    scale = bench.time_scale if time_scale is None else time_scale
+
+    def rig(injected: Faults | None = None) -> StageRig:
+        emulator = bench.emulator(injected or faults, scale)
+        if emulators is not None:
+            emulators.append(emulator)
+        emulator.start()
+        return StageRig(
+            bench.driver(profile, emulator.port),
+            carriage_mm=emulator.carriage_mm,  # type: ignore[attr-defined]
+            received=lambda: emulator.received,
+            release=emulator.stop,
+        )
+
+    return StageSubject(
+        rig, profile, catchable=catchable, inject=lambda fault: rig(bench.faults[fault])
+    )
+
+
+@pytest.mark.parametrize("check", CHECKS, ids=lambda check: f"{check.tier.value}-{check.name}")
+def test_stage_contract(stage_bench: Bench, check: Any) -> None:
+    if check.name == "stop_moving":
+        tested = subject(stage_bench, catchable=True, time_scale=STOPPABLE, **stage_bench.stoppable)
+    else:
+        tested = subject(stage_bench)
+    try:
+        check.run(tested)
+    except NotApplicable as reason:
+        pytest.skip(str(reason))
+
+
+def test_a_stage_that_breaks_a_rule_fails_the_contract_naming_it(stage_bench: Bench) -> None:
+    """An emulator whose second move stalls breaks the move rule: the contract says which, the
+    rules it keeps pass, and no carriage left the soft limits but for the homing travel beyond
+    them (the emulators' recorded extent)."""
+    emulators: list[PtyDevice] = []
+    broken = subject(stage_bench, faults=Faults(stall_on_move=2), emulators=emulators)
+    outcomes = {o.check: o for o in run_checks(CHECKS, broken, tiers=(Tier.BASIC,))}
+    moves = outcomes["moves"]
+    assert moves.passed is False
+    assert moves.detail.startswith("Each move returns at rest at its target"), moves.detail
+    assert "raised StageAlarm" in moves.detail
+    for name in ("identity", "unhomed", "soft_limits", "homing", "closed"):
+        assert outcomes[name].passed, outcomes[name]
+    settings = broken.settings
+    low, high = settings.soft_limits_mm
+    switch_mm = settings.switch_reading_mm
+    assert emulators
+    for emulator in emulators:
+        span_low, span_high = emulator.carriage_span_mm()  # type: ignore[attr-defined]
+        assert min(low, switch_mm) - 1e-6 <= span_low <= span_high <= max(high, switch_mm) + 1e-6
 
 
 class Rig(NamedTuple):
@@ -214,7 +297,9 @@ def homed(open_rig: Callable[..., Rig]) -> Rig:
     return open_rig()
 
 
-def test_connect_identifies_the_firmware_and_refuses_moves_until_homed(connected: Rig) -> None:
+def test_connect_identifies_the_firmware_and_refuses_an_unhomed_move_in_its_words(
+    connected: Rig,
+) -> None:
     bench, emulator, stage = connected
     assert isinstance(stage, Stage)
     assert stage.firmware == bench.firmware
@@ -224,39 +309,6 @@ def test_connect_identifies_the_firmware_and_refuses_moves_until_homed(connected
     with pytest.raises(error, match=match):
         stage.move_to(5.0)
     assert emulator.received == sent
-
-
-def test_home_clears_needs_homing_and_reads_the_home_position(connected: Rig) -> None:
-    bench, emulator, stage = connected
-    stage.home()
-    assert not stage.needs_homing
-    home_mm = bench.settings.home_reading_mm
-    assert stage.position() == pytest.approx(home_mm, abs=bench.reading_mm)
-    assert emulator.position_mm() == pytest.approx(bench.machine_mm(home_mm), abs=1e-9)
-
-
-def test_moves_complete_only_when_the_controller_is_idle_at_the_target(
-    open_rig: Callable[..., Rig],
-) -> None:
-    bench, emulator, stage = open_rig(time_scale=MOVING)
-    for target_mm in (5.0, 12.5, 7.25):
-        readback_mm = stage.move_to(target_mm)
-        assert controller_idle(emulator)
-        placed_mm = emulator.position_mm()
-        assert placed_mm == pytest.approx(bench.machine_mm(target_mm), abs=bench.placement_mm)
-        assert readback_mm == pytest.approx(target_mm, abs=bench.reading_mm)
-        assert bench.machine_mm(readback_mm) == pytest.approx(placed_mm, abs=bench.reading_mm)
-    assert stage.position() == pytest.approx(7.25, abs=bench.reading_mm)
-
-
-def test_soft_limits_refuse_before_any_byte_is_sent(homed: Rig) -> None:
-    bench, emulator, stage = homed
-    sent = emulator.received
-    for target_mm in (-0.001, 15.001, float("nan")):
-        with pytest.raises(StageLimit, match="outside the soft limits"):
-            stage.move_to(target_mm)
-    assert emulator.received == sent
-    assert emulator.position_mm() == bench.machine_mm(bench.settings.home_reading_mm)
 
 
 def test_dropped_reply_times_out_and_a_retry_completes(
@@ -280,71 +332,6 @@ def test_corrupt_reply_is_a_rejection_and_a_retry_completes(
         stage.move_to(5.0)
     assert caught.value.reply == bench.corrupted
     assert stage.move_to(5.0) == pytest.approx(5.0, abs=bench.reading_mm)
-
-
-def test_disconnect_is_reported_as_disconnected(
-    stage_bench: Bench, open_rig: Callable[..., Rig]
-) -> None:
-    _, emulator, stage = open_rig(Faults(disconnect_after=stage_bench.first_move))
-    with contextlib.suppress(StageDisconnected):
-        stage.move_to(5.0)
-    deadline = time.monotonic() + 2.0
-    while emulator.connected and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert not emulator.connected
-    with pytest.raises(StageDisconnected):
-        stage.move_to(6.0)
-    with pytest.raises(StageDisconnected):
-        stage.position()
-    stage.close()
-    stage.close()  # safe twice (and once more at teardown)
-
-
-def test_stall_raises_the_alarm_where_the_carriage_stopped(
-    stage_bench: Bench, open_rig: Callable[..., Rig]
-) -> None:
-    """The stall fault stops the first move at half its distance (Faults.stall_fraction)."""
-    bench, emulator, stage = open_rig(Faults(stall_on_move=1))
-    start_mm = bench.settings.home_reading_mm
-    with pytest.raises(StageAlarm, match=bench.stall):
-        stage.move_to(10.0)
-    halfway_mm = bench.machine_mm((start_mm + 10.0) / 2)
-    assert emulator.position_mm() == pytest.approx(halfway_mm, abs=max(bench.placement_mm, 1e-3))
-
-
-def test_stop_from_another_thread_halts_a_move_and_keeps_the_position(
-    stage_bench: Bench, open_rig: Callable[..., Rig]
-) -> None:
-    bench, emulator, stage = open_rig(time_scale=STOPPABLE, **stage_bench.stoppable)
-    errors: list[BaseException] = []
-
-    def move() -> None:
-        try:
-            stage.move_to(10.0)
-        except StageError as exc:
-            errors.append(exc)
-
-    low, high = bench.settings.soft_limits_mm
-    near_home_mm = min(max(bench.settings.home_reading_mm, low), high)
-    stage.move_to(near_home_mm)  # into the soft limits (home lies at or beyond them)
-    start_mm, target_mm = bench.machine_mm(near_home_mm), bench.machine_mm(10.0)
-    mover = threading.Thread(target=move)
-    mover.start()
-    deadline = time.monotonic() + 5.0
-    while abs(emulator.position_mm() - start_mm) < 0.05:
-        assert time.monotonic() < deadline, "the move never started"
-        threading.Event().wait(0.005)
-    stage.stop()
-    mover.join(timeout=5.0)
-    assert not mover.is_alive()
-    stopped_mm = emulator.position_mm()
-    assert len(errors) == 1 and "interrupted by stop()" in str(errors[0])
-    assert controller_idle(emulator)
-    assert min(start_mm, target_mm) < stopped_mm < max(start_mm, target_mm)
-    reading_mm = stage.position()
-    assert bench.machine_mm(reading_mm) == pytest.approx(stopped_mm, abs=bench.reading_mm)
-    resume_mm = round(reading_mm + math.copysign(0.02, 10.0 - reading_mm), 3)
-    assert stage.move_to(resume_mm) == pytest.approx(resume_mm, abs=bench.reading_mm)
 
 
 def test_a_move_or_homing_started_while_a_stop_is_under_way_ends_at_once(

@@ -22,7 +22,8 @@ Tier BASIC (`BASIC_CHECKS`):
   before anything is sent, homed or not;
 - homing: the homing cycle ends at the home reading, and the reading is then trusted;
 - moves: each move returns at rest at its target, read back within the tolerance, and
-  `position()` then agrees;
+  `position()` then agrees (and the carriage is there, where the harness sees it: an emulator
+  with ideal mechanics);
 - stop_at_rest: a stop at rest returns, keeps the position, and the stage moves again;
 - stop_moving: a stop from another thread ends a move at rest between its start and target
   (or, caught too late, at the target), the reading kept, and the stage moves again; a move
@@ -266,6 +267,13 @@ def check_moves(subject: StageSubject) -> None:
                 "position() agrees with the move's read-back",
                 f"{reading_mm} vs {readback_mm} mm",
             )
+            if rig.carriage_mm is not None:
+                carriage = rig.carriage_mm()
+                require(
+                    abs(carriage - readback_mm) <= slack_mm,
+                    "the read-back is where the carriage is",
+                    f"carriage at {carriage} mm, read back {readback_mm} mm",
+                )
 
 
 def check_stop_at_rest(subject: StageSubject) -> None:
