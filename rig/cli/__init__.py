@@ -36,6 +36,7 @@ COMMANDS = (
     "plan",
     "acquire",
     "stage",
+    "selftest",
     "inspect",
     "export",
     "importing",

@@ -196,6 +196,11 @@ class EmulatedStage:
         """Whether the driver refuses moves until homed."""
         return self.driver.needs_homing
 
+    @property
+    def reference(self) -> str:
+        """What the driver's reading is relative to (rig.devices.stage.REFERENCES)."""
+        return self.driver.reference
+
     def carriage_mm(self) -> float:
         """The true carriage travel from stage zero (what the virtual camera renders at)."""
         return float(self.emulator.carriage_mm())

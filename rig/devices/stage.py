@@ -292,6 +292,16 @@ class Stage(Protocol):
         """Firmware identification read during `connect` (banner, build info, device id)."""
         ...
 
+    @property
+    def needs_homing(self) -> bool:
+        """Whether moves are refused until the stage is homed."""
+        ...
+
+    @property
+    def reference(self) -> str:
+        """What a reading is relative to (`REFERENCES`)."""
+        ...
+
     def connect(self) -> None:
         """Open the port, handshake, identify and check the firmware version."""
         ...

@@ -37,6 +37,7 @@ import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -44,6 +45,9 @@ from zcam.config.errors import InputError
 from zcam.rig.devices.camera import Camera, Reporting
 from zcam.rig.devices.contract import Check, ContractFailure, NotApplicable, Tier, require
 from zcam.rig.errors import CameraError, CameraTimeout, InvalidFrame, StaleFrame
+
+if TYPE_CHECKING:
+    from zcam.config.profile import Profile
 
 RETURN_WITHIN_TIMEOUTS = 20
 """A capture that times out must return within this many frame timeouts (or 60 s)."""
@@ -300,3 +304,24 @@ FAULT_CHECKS: list[Check[CameraSubject]] = [
 ]
 CHECKS: list[Check[CameraSubject]] = BASIC_CHECKS + FAULT_CHECKS
 """The whole camera contract, first tier first."""
+
+
+def profile_subject(profile: Profile) -> CameraSubject:
+    """The camera of a profile as the contract's first-tier subject, opened afresh for every
+    check; a camera that renders at an emulated stage (the virtual camera) renders at the
+    middle of the soft limits."""
+    from zcam.config.camera import camera_backend
+    from zcam.rig.devices.factory import open_camera
+
+    def make() -> Camera:
+        if camera_backend(profile.camera.kind).renders_at_stage:
+            from zcam.rig.devices.simulated import camera_at_reading
+
+            middle_mm = sum(profile.stage.soft_limits_mm) / 2
+            camera, _ = camera_at_reading(profile, lambda: middle_mm)
+            return camera
+        return open_camera(profile)
+
+    return CameraSubject(
+        make, profile.plan.exposure_s, frame_timeout_s=profile.camera.frame_timeout_s
+    )

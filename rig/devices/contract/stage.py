@@ -29,7 +29,7 @@ Tier BASIC (`BASIC_CHECKS`):
   (or, caught too late, at the target), the reading kept, and the stage moves again; a move
   too quick to be caught is not applicable unless the subject says its moves can be caught
   (`catchable`);
-- closed: closing twice is safe, and a closed stage connects again.
+- closed: closing twice is safe, and a closed stage gives its device back (a new one opens).
 
 Tier FAULTS (`FAULT_CHECKS`), one per `StageFault`: a reply that never comes is a
 `StageTimeout`, a garbled one a `StageRejected`, and after either the next move completes; a
@@ -48,6 +48,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from zcam.config.stage import StageBlock, stage_backend
 from zcam.rig.devices.contract import Check, ContractFailure, NotApplicable, Tier, require
@@ -60,6 +61,9 @@ from zcam.rig.errors import (
     StageRejected,
     StageTimeout,
 )
+
+if TYPE_CHECKING:
+    from zcam.config.profile import Profile
 
 MOVE_WAIT_S = 120.0
 """The longest a check waits for a stopped move to return."""
@@ -359,18 +363,17 @@ def _wait_for_motion(
 
 
 def check_closed(subject: StageSubject) -> None:
-    """Closing twice is safe, and a closed stage connects again."""
+    """Closing twice is safe, and a closed stage gives its device back: it opens again."""
     rig = subject.make()
     try:
         rig.stage.connect()
         rig.stage.close()
         rig.stage.close()
-        rig.stage.connect()
-        reading_mm = rig.stage.position()
-        require(math.isfinite(reading_mm), "a closed stage connects again", f"reads {reading_mm}")
     finally:
-        rig.stage.close()
         rig.release()
+    with connected(subject.make()) as again:
+        reading_mm = again.stage.position()
+        require(math.isfinite(reading_mm), "a closed stage's device opens again", f"{reading_mm}")
 
 
 EXPECTED: dict[StageFault, type[StageError]] = {
@@ -482,3 +485,23 @@ FAULT_CHECKS: list[Check[StageSubject]] = [
 ]
 CHECKS: list[Check[StageSubject]] = BASIC_CHECKS + FAULT_CHECKS
 """The whole stage contract, first tier first."""
+
+
+def profile_subject(profile: Profile, *, home: bool = False) -> StageSubject:
+    """The stage of a profile as the contract's subject, opened afresh for every check as the
+    factory opens it (an emulator for `port = "sim"`, whose carriage and received bytes the
+    checks then see; an owned port; a service's). It may home when `home` says so, and always
+    on an emulator (`port = "sim"` starts one, unhomed, for every check)."""
+    from zcam.rig.devices.factory import open_stage
+
+    def make() -> StageRig:
+        stage = open_stage(profile)
+        emulator = getattr(stage, "emulator", None)
+        received = getattr(emulator, "received", None)
+        return StageRig(
+            stage,
+            carriage_mm=getattr(stage, "carriage_mm", None),
+            received=(lambda: bytes(emulator.received)) if received is not None else None,
+        )
+
+    return StageSubject(make, profile.stage, home=home or profile.stage.is_sim)
