@@ -18,8 +18,8 @@ optional extra that installs its SDK, and whether it renders at an emulated stag
 camera, which the simulated rig wires in). `register_camera` adds one (a new backend, or a
 test's own; `CAMERA_BACKENDS.unregister` removes it); the profile's `[camera]` block accepts
 every registered kind (config.registry), and an unknown kind is refused in one line listing
-them. The registry lives here, below `rig`, because validating a
-profile needs the settings models and `config` never imports `rig`.
+them. The registry lives here, below `rig`, because validating a profile needs the settings
+models and `config` never imports `rig`.
 """
 
 from __future__ import annotations

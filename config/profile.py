@@ -65,7 +65,8 @@ class ProfileError(InputError):
 
 
 class Profile(Settings):
-    """Every settings block of one rig."""
+    """Every settings block of one rig. `[stage]` and `[camera]` are validated by the model
+    their `kind` names in the stage and camera registries (config.registry)."""
 
     description: Text = ""
     mask: MaskSettings = MSequenceMask()

@@ -1,4 +1,15 @@
-"""Settings for the axial stage, discriminated by `kind` (`grbl` or `zaber`).
+"""Settings for the axial stage, told apart by `kind`, and the registry of stage backends.
+
+Every stage block is a `StageBlock` (soft limits, tolerances, timeouts, speeds, homing); a block
+whose controller sits on a serial port is a `SerialStageBlock` (`port`, `port_url`, `baudrate`).
+The registry (`STAGE_BACKENDS`, config.registry) is the one place that knows the stage kinds:
+each `StageBackend` declares its settings model (whose `step_grid` is its step grid), its
+driver and emulator (`module:name` paths, imported only when used), whether its port is serial,
+its optional capabilities and what it keeps between connections. `register_stage` adds one
+(`STAGE_BACKENDS.unregister` removes it); the profile's `[stage]` block accepts every registered
+kind and refuses another in one line listing them. What differs between backends is a method of
+the block (`check_homing_side`, `stated_motion`, `step_grid`), never a test of its kind. The
+bundled backends are `grbl` and `zaber`.
 
 `port` is a serial device, as an absolute path (`/dev/ttyUSB0`) or a Windows port (`COM3`), or
 `"sim"`, which starts the matching emulator behind a pseudo-terminal. A pyserial URL

@@ -110,6 +110,7 @@ INVOCATIONS: dict[Command, Callable[[Outputs], list[str]]] = {
     ("stage", "stop"): lambda o: ["stage", "sim", "stop"],
     ("stage", "unlock"): lambda o: ["stage", "sim", "unlock"],
     ("stage", "resume"): lambda o: ["stage", "sim", "resume"],
+    ("selftest",): lambda o: ["selftest", "sim", "--stage"],
     ("analyze",): lambda o: [
         "analyze",
         *("--profile", str(o.small_profile()), "--mask", "stereo", "--planes", "3"),

@@ -1,13 +1,15 @@
 """Build the profile's devices: the one place where `rig` reaches `sim` (DESIGN.md §1, §6).
 
 `open_stage(profile)` returns the stage driver for the profile's `[stage]` block, not yet
-connected; it is a context manager that connects on entry and closes on exit:
+connected: the `StageBase` its registered backend names (`config.stage.STAGE_BACKENDS`),
+imported then, keeping the sensor `geometry.min_safe_gap_mm` behind the mask. It is a context
+manager that connects on entry and closes on exit:
 
     with open_stage(profile) as stage:
         stage.home()
         stage.move_to(7.5)
 
-With `port = "sim"` the matching controller emulator (sim.grbl, sim.zaber) is started on a
+With `port = "sim"` the emulator the backend names (sim.emulators) is started on a
 pseudo-terminal first and the real driver is pointed at its pty, so pyserial and the parsing
 code run exactly as on the bench. The result is then an `EmulatedStage`: the driver plus the
 emulator it owns (`stage.emulator`, whose `carriage_mm()` is the true carriage travel the
@@ -16,12 +18,14 @@ its rates, accelerations and steps per mm from the profile, its mechanics (steps
 backlash) from the sim truth and its faults from the profile's `[sim.stage_faults]` (unless
 the caller passes its own); `sim` is imported only inside these functions.
 
-A serial device (not `"sim"`, not a pyserial URL) is owned by this process while it is open
+A serial device (a serial backend's port, not `"sim"`, not a pyserial URL) is owned by this
+process while it is open
 (rig.devices.ownership, rig.devices.service): `open_stage` returns an `OwnedStage`, which takes
 the port's lock on connect (PortBusy naming the holder when another process has it) and serves
 a control socket through which `zcam stage PROFILE stop` reaches it. When the port is owned by
 the port-owning service (`zcam stage PROFILE serve`), it returns a `ServiceStage` instead, a
-Stage that sends each request to the service.
+Stage that sends each request to the service. A backend without a serial port gets its
+driver as it is.
 
 `open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open: the
 driver that the block's registered backend names (`config.camera.CAMERA_BACKENDS`, which maps
@@ -38,7 +42,8 @@ camera opens before the stage homes, and frames of another shape or bit depth th
 profile's `[sensor]` are refused then (`check_camera_frames`), before anything moves. The
 virtual camera with an emulator served on a pty by `zcam sim serve` (another process) renders at
 the stage's read-back (that emulator has ideal mechanics), so a bench profile can be tried end
-to end on it; with a real stage it is refused (`check_sim_camera`).
+to end on it, and so does it at a software-only stage backend's (`simulated`); with a real
+stage it is refused (`check_sim_camera`).
 """
 
 from __future__ import annotations

@@ -33,7 +33,9 @@ is acknowledged and a `?` read-back reports Idle at the rounded target within th
 (plus half the report's last digit); then the settle time passes. Positions reported in inches
 (`$13=1`, 4 decimals) are converted.
 
-Safety. A target outside the soft limits or the controller's workspace is refused before any
+Safety. The rules every stage keeps (soft limits, the safe gap, the unhomed refusal, the homing
+and read-back checks, the stop flag) are `StageBase`'s (rig.devices.stage); this driver adds its
+protocol's. A target outside the soft limits or the controller's workspace is refused before any
 byte is sent; so is a homing cycle that would cross the soft limits (`check_homing_move`, with
 the controller's own `$23`). Startup lines that change units or distance mode or move are
 refused on connect.

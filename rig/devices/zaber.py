@@ -26,7 +26,8 @@ every `poll_interval_s`) until the axis is IDLE, then the read-back must be with
 then the settle time passes. The poll deadline comes from the move's trapezoidal profile
 (`rig.timing`, with the device's own maxspeed and accel when it reports them) plus a margin.
 
-Safety. Soft limits are checked before any byte is sent. `home` travels toward smaller readings
+Safety. The rules every stage keeps are `StageBase`'s (rig.devices.stage): soft limits are
+checked before any byte is sent. `home` travels toward smaller readings
 to the home sensor and must end reading 0 (`home_reading_mm`), else it is an alarm and the stage
 stays unhomed. `WR` (no reference position) means
 the stage is not homed: absolute moves are refused until `home()`, unless the profile sets
