@@ -9,7 +9,8 @@ its optional capabilities and what it keeps between connections. `register_stage
 (`STAGE_BACKENDS.unregister` removes it); the profile's `[stage]` block accepts every registered
 kind and refuses another in one line listing them. What differs between backends is a method of
 the block (`check_homing_side`, `stated_motion`, `step_grid`), never a test of its kind. The
-bundled backends are `grbl` and `zaber`.
+bundled backends are `grbl`, `zaber` and `micromanager` (the Z stage of a Micro-Manager
+configuration).
 
 `port` is a serial device, as an absolute path (`/dev/ttyUSB0`) or a Windows port (`COM3`), or
 `"sim"`, which starts the matching emulator behind a pseudo-terminal. A pyserial URL
@@ -66,6 +67,7 @@ from zcam.config.base import (
     PositiveFloat,
     PositiveInt,
     PositiveSeconds,
+    ProfilePath,
     Settings,
     Text,
     ordered_range,
@@ -559,6 +561,49 @@ class ZaberStage(SerialStageBlock):
         )
 
 
+class MicroManagerStage(StageBlock):
+    """The Z stage (focus drive) of a Micro-Manager configuration through pymmcore-plus
+    (`pip install 'zcam[micromanager]'`), with zcam's soft limits and safe gap enforced above
+    MMCore's (rig.devices.stage.StageBase).
+
+    `config_file` is the Micro-Manager `.cfg` (a lab's own, or one with Python devices for
+    pymmcore-plus's UniMMCore), `micromanager_path` the folder of its device adapters (None:
+    the one pymmcore-plus finds), `device` the stage's label (None: the configuration's
+    Core-Focus). MMCore positions are µm; a stage reading is that position in mm. `homing =
+    "device"` runs the device's own homing (MMCore's `home`), which must end at
+    `home_position_mm` (stated for the device, as for any stage: it has no safe default);
+    `"none"`: readings are relative to the device's own origin, and `zcam acquire` needs
+    `acquire_without_homing = true`.
+    """
+
+    kind: Literal["micromanager"] = "micromanager"
+    config_file: ProfilePath
+    micromanager_path: ProfilePath | None = None
+    device: Text | None = None
+    homing: Literal["device", "none"] = "device"
+    acquire_without_homing: Bool = False
+
+    @field_validator("config_file", "micromanager_path", "device", mode="before")
+    @classmethod
+    def _filled_in(cls, value: Any) -> Any:
+        return reject_placeholder(value)
+
+    @model_validator(mode="after")
+    def _bench_fields(self) -> MicroManagerStage:
+        self._require_for_bench("soft_limits_mm", *(_HOMING_KEYS if self.homes else ()))
+        return self
+
+    @property
+    def homes(self) -> bool:
+        """Whether the device homes (`homing = "device"`)."""
+        return self.homing != NO_HOMING
+
+    @property
+    def step_grid(self) -> StepGrid:
+        """MMCore reads positions as µm floats: no step grid, a read-back of 1 nm."""
+        return StepGrid(None, 1e-6)
+
+
 def check_homing_geometry(
     stage: StageBlock, geometry: GeometrySettings, plan: PlanSettings
 ) -> None:
@@ -711,6 +756,15 @@ for _backend in (
         emulator="zcam.sim.emulators:zaber_emulator",
         keeps_reference=True,
         unhomed_reason="the device reports WR: no reference position since it powered up",
+    ),
+    StageBackend(
+        "micromanager",
+        MicroManagerStage,
+        "zcam.rig.devices.micromanager_stage:MicroManagerStageDriver",
+        serial=False,
+        unhomed_reason="this command's core has not homed the device",
+        extra="micromanager",
+        sdk="pymmcore_plus",
     ),
 ):
     register_stage(_backend)

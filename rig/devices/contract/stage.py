@@ -497,11 +497,14 @@ def profile_subject(profile: Profile, *, home: bool = False) -> StageSubject:
     def make() -> StageRig:
         stage = open_stage(profile)
         emulator = getattr(stage, "emulator", None)
-        received = getattr(emulator, "received", None)
+
+        def received() -> bytes:
+            return bytes(emulator.received)
+
         return StageRig(
             stage,
             carriage_mm=getattr(stage, "carriage_mm", None),
-            received=(lambda: bytes(emulator.received)) if received is not None else None,
+            received=received if hasattr(emulator, "received") else None,
         )
 
     return StageSubject(make, profile.stage, home=home or profile.stage.is_sim)
