@@ -48,7 +48,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from zcam.config.stage import StageBlock, stage_backend
 from zcam.rig.devices.contract import Check, ContractFailure, NotApplicable, Tier, require
@@ -496,7 +496,7 @@ def profile_subject(profile: Profile, *, home: bool = False) -> StageSubject:
 
     def make() -> StageRig:
         stage = open_stage(profile)
-        emulator = getattr(stage, "emulator", None)
+        emulator: Any = getattr(stage, "emulator", None)
 
         def received() -> bytes:
             return bytes(emulator.received)
