@@ -33,6 +33,7 @@ COMMANDS = (
     "plan",
     "acquire",
     "stage",
+    "live",
     "inspect",
     "export",
     "importing",
