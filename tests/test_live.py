@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -39,6 +41,7 @@ import numpy as np
 import pytest
 import serial
 from selenium import webdriver
+from selenium.common.exceptions import TimeoutException
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.support.ui import WebDriverWait
 
@@ -61,9 +64,11 @@ CHROMIUM_FLAGS = (
     "--disable-background-networking",
     "--disable-component-update",
     "--disable-sync",
-    "--window-size=1400,1100",
+    "--window-size=1400,1500",
 )
 WAIT_S = 90.0
+SHOWN = ("connection", "message", "frame-seq", "stage-mode", "stage-action", "stage-last")
+SHOWN += ("camera-error", "run-status", "run-note", "run-problems")
 BOARD_SETUP = ("$22=1", "$20=1", "$21=1", "$102=800")
 STEP_MM = 1 / 800
 READING_OFFSET_MM = 13.0
@@ -86,7 +91,7 @@ gap_at_stage_zero_mm = 0.0
 gap_near_mm = 5.0
 gap_far_mm = 10.0
 n_positions = {n_positions}
-exposure_s = {exposure_s}
+exposure_s = 0.005
 overshoot_mm = 0.05
 settle_s = 0.0
 
@@ -108,6 +113,7 @@ kind = "sim"
 
 [sim]
 seed = 0
+time_scale = {time_scale}
 
 [sim.noise]
 full_well_e = 20000.0
@@ -128,17 +134,14 @@ FAST_HOMING = '"$24" = 600.0\n"$25" = 1200.0\n'
 
 
 def write_profile(
-    path: Path,
-    port: str,
-    *,
-    n_positions: int = 8,
-    exposure_s: float = 0.005,
-    slow: bool = False,
+    path: Path, port: str, *, n_positions: int = 8, time_scale: float = 1.0, slow: bool = False
 ) -> Path:
+    """The bench profile on `port`; `time_scale` stretches the virtual camera's 5 ms exposure
+    (a run's frames then take their time without saturating), `slow` the stage's rates."""
     text = PROFILE.format(
         port=port,
         n_positions=n_positions,
-        exposure_s=exposure_s,
+        time_scale=time_scale,
         rates=SLOW_RATES if slow else "",
         homing=FAST_HOMING if slow else "",
     )
@@ -261,10 +264,16 @@ class Page:
         return [str(t) for t in self.js(script, list(ids))]
 
     def wait(self, condition: Callable[[], Any], what: str) -> Any:
+        """Wait for `condition`; on a timeout, fail saying what the page showed."""
+
         def check(_driver: Any) -> Any:
             return condition()
 
-        return WebDriverWait(self.driver, WAIT_S, poll_frequency=0.05).until(check, what)
+        try:
+            return WebDriverWait(self.driver, WAIT_S, poll_frequency=0.05).until(check, what)
+        except TimeoutException:
+            shown = dict(zip(SHOWN, self.texts(*SHOWN), strict=True))
+            pytest.fail(f"waited {WAIT_S} s for {what}; the page showed {shown}", pytrace=False)
 
     def click(self, element_id: str) -> None:
         script = "return document.getElementById(arguments[0]).disabled"
@@ -406,6 +415,24 @@ def test_the_preview_is_block_means_with_a_bit_for_every_saturated_block() -> No
     assert set(zip(*np.nonzero(bits), strict=True)) == {(1, 1), (10, 22)}
 
 
+def test_a_taken_address_is_refused_in_one_line_before_any_device_opens() -> None:
+    with socket.create_server(("0.0.0.0", 0)) as taken:
+        port = taken.getsockname()[1]
+        command = ["zcam", "live", "sim-point", "--host", "0.0.0.0", "--port", str(port)]
+        done = subprocess.run(
+            [sys.executable, "-m", *command],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert done.returncode == 2 and done.stdout == ""  # no address printed
+    warning, refusal = done.stderr.splitlines()
+    assert warning.startswith("zcam: warning: --host 0.0.0.0: the page is reachable from other")
+    assert refusal.startswith(f"zcam: --host 0.0.0.0 --port {port}: cannot listen there (")
+    log = os.environ.get("ZCAM_SIM_TRUE_GAP_LOG", "")
+    assert log and not Path(log).exists()  # no simulated stage was opened (and closed)
+
+
 def simulator(profile: Path, reading_mm: float) -> Any:
     """The virtual camera of the profile, rendering at `reading_mm` (the simulator's truth)."""
     from zcam.rig.devices.simulated import camera_at_reading
@@ -523,7 +550,8 @@ def test_exposure_set_on_the_page_changes_the_mean_as_the_sensor_model_says(
         mean, shown_s, reading = page.texts("stat-mean", "frame-exposure", "frame-stage")
         assert float(shown_s) == exposure_s
         camera = simulator(bench.profile, float(reading))
-        expected = camera.sensor_model.expected_adu(camera.irradiance(), exposure_s, 1.0).mean()
+        gain = load_profile(bench.profile).camera.gain
+        expected = camera.sensor_model.expected_adu(camera.irradiance(), exposure_s, gain).mean()
         assert float(mean) == pytest.approx(expected, rel=2e-3, abs=0.5)
         means[exposure_s] = float(mean)
     offset = load_profile(bench.profile).sim.noise.dark_offset_adu
@@ -551,14 +579,18 @@ def test_a_run_by_zcam_acquire_is_followed_frame_by_frame_and_stopped_from_the_p
     page.home()
     run = bench.folder / "run1"
     n_positions = 16
-    profile = write_profile(
-        bench.folder / "rig-run.toml", bench.emulator.port, n_positions=n_positions, exposure_s=0.5
+    profile = write_profile(  # each frame's exposure takes 0.5 s
+        bench.folder / "rig-run.toml", bench.emulator.port, n_positions=n_positions, time_scale=100
     )
     page.type("run-path", str(run))
     page.request("btn-follow", "following")
     acquire = zcam("acquire", str(profile), "--out", str(run))
     try:
-        page.wait(lambda: len(_shown_run_frames(page)) >= 2, "two frames of the run shown")
+        page.wait(
+            lambda: len(_shown_run_frames(page)) >= 2 or acquire.poll() is not None,
+            "two frames of the run shown",
+        )
+        assert acquire.poll() is None, acquire.communicate()[1]
         keep_figure(page.screenshot(bench.folder / "following.png"), "live-following-a-run.png")
         page.request("btn-run-stop", "stopped")
         _, err = acquire.communicate(timeout=300)

@@ -5,7 +5,8 @@ frame rate), the point source's centroid, width and peak over the stage's gap, t
 (reading, gap, homed, the soft limits; home, jog, move to a reading or a gap, stop) and the
 camera's exposure and gain, or a run that `zcam acquire` is writing (`--follow RUN`, or from
 the page), frame by frame, with its progress, the time left and stop. It prints the page's
-address, with its random token, on stdout and opens nothing itself; Ctrl-C ends it (130).
+address, with its random token, on stdout and opens nothing itself; Ctrl-C (or SIGTERM) ends
+it, stopping a move it started and giving the port back (130).
 
 The stage is reached through the port's owner, as every `zcam stage` command reaches it
 (`zcam stage PROFILE serve`, or an `acquire`, which takes only stop); when nobody owns the
@@ -18,6 +19,7 @@ extra: pip install 'zcam[live]'.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -71,6 +73,7 @@ def _command(args: argparse.Namespace) -> int:
             "choose another port (--port 0 takes any free one)"
         ) from None
     token = new_token()
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # as Ctrl-C: stop, then let go
     try:
         session.open(Path(args.follow) if args.follow else None)
         print(page_address(sock, args.host, token), flush=True)
@@ -78,7 +81,12 @@ def _command(args: argparse.Namespace) -> int:
     finally:
         session.close()
         sock.close()
+        signal.signal(signal.SIGTERM, previous)
     return int(ExitCode.OK)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

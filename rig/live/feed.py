@@ -10,8 +10,9 @@ Flow control. A page acknowledges each frame once it has painted it, and may hav
 `CREDITS` frames unacknowledged; a subscriber holds at most one camera frame waiting (a newer
 one replaces it: a live view shows the latest frame) but every frame of a run, in order (a
 followed run is shown frame by frame). The camera's loop captures only while some page can
-take a frame (`FrameFeed.wait_for_demand`), so a slow page slows the capture instead of
-filling a queue, and nothing is captured while no page is open.
+take a frame and the encoder is idle (`FrameFeed.wait_for_demand`), so a frame never waits for
+the encoder, a slow page slows the capture instead of filling a queue, and nothing is captured
+while no page is open.
 
 A frame message is binary: a 4-byte little-endian length, a JSON header (the frame's figures,
 its point source, its histogram, where it came from, the preview's shape), the preview's gray
@@ -21,6 +22,7 @@ levels (rows × columns bytes) and its saturation bits (rig.live.analysis.Previe
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import struct
@@ -145,8 +147,9 @@ class Subscriber:
     state_dirty: bool = True
 
     def poke(self) -> None:
-        """Wake the page's sender (from any thread)."""
-        self.loop.call_soon_threadsafe(self.wake.set)
+        """Wake the page's sender (from any thread; nothing once the server's loop is closed)."""
+        with contextlib.suppress(RuntimeError):
+            self.loop.call_soon_threadsafe(self.wake.set)
 
     def can_take_camera_frame(self) -> bool:
         return self.camera is None and self.credits > len(self.run)
@@ -163,6 +166,7 @@ class FrameFeed:
         self._run: deque[LiveFrame] = deque()
         self._subscribers: list[Subscriber] = []
         self._sequence = 0
+        self._encoding = False
         self._closed = False
         self._thread = threading.Thread(target=self._encode_loop, name="zcam-live-encoder")
         self._thread.daemon = True
@@ -190,7 +194,8 @@ class FrameFeed:
             return True
 
     def _demand(self) -> bool:
-        return self._camera is None and any(s.can_take_camera_frame() for s in self._subscribers)
+        idle = self._camera is None and not self._encoding
+        return idle and any(s.can_take_camera_frame() for s in self._subscribers)
 
     def subscribe(self, loop: asyncio.AbstractEventLoop) -> Subscriber:
         subscriber = Subscriber(loop)
@@ -256,6 +261,7 @@ class FrameFeed:
                 self._lock.wait()
             if self._closed:
                 return None
+            self._encoding = True
             if self._run:
                 return self._run.popleft()
             frame, self._camera = self._camera, None
@@ -268,9 +274,13 @@ class FrameFeed:
                 data = encode(frame, self._sequence, self.view, self.sensor)
             except Exception:
                 log.exception("could not encode a frame for the page")
+                with self._lock:
+                    self._encoding = False
+                    self._lock.notify_all()
                 continue
             message = Message(data, frame.run is not None)
             with self._lock:
+                self._encoding = False
                 subscribers = list(self._subscribers)
                 for subscriber in subscribers:
                     if message.from_run:

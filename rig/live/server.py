@@ -271,8 +271,8 @@ async def _stream(session: LiveSession, websocket: WebSocket) -> None:
         pass
     finally:
         receiver.cancel()
-        with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, Exception):
-            await receiver
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await receiver  # its end (a disconnect, or this cancel) is not news
         feed.unsubscribe(subscriber)
 
 
@@ -305,9 +305,8 @@ def allowed_hosts(sock: socket.socket, host: str) -> frozenset[str] | None:
     return frozenset({f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}"})
 
 
-def serve(session: LiveSession, sock: socket.socket, token: str, host: str) -> None:
-    """Serve the page on `sock` until SIGINT or SIGTERM (re-raised here once the server has
-    shut down, as uvicorn does)."""
+def make_server(session: LiveSession, sock: socket.socket, token: str, host: str) -> uvicorn.Server:
+    """The uvicorn server of the page on `sock` (not yet running)."""
     app = create_app(session, token, allowed_hosts(sock, host))
     config = uvicorn.Config(
         app,
@@ -315,6 +314,13 @@ def serve(session: LiveSession, sock: socket.socket, token: str, host: str) -> N
         access_log=False,
         lifespan="off",
         ws="websockets-sansio",
+        ws_per_message_deflate=False,  # compressing each frame took longer than sending it
         timeout_graceful_shutdown=2,
     )
-    uvicorn.Server(config).run(sockets=[sock])
+    return uvicorn.Server(config)
+
+
+def serve(session: LiveSession, sock: socket.socket, token: str, host: str) -> None:
+    """Serve the page on `sock` until SIGINT or SIGTERM (re-raised here once the server has
+    shut down, as uvicorn does)."""
+    make_server(session, sock, token, host).run(sockets=[sock])

@@ -10,7 +10,7 @@ const $ = (id) => document.getElementById(id);
 const fixed = (v, n) => (v === null || v === undefined || !Number.isFinite(v) ? "–" : v.toFixed(n));
 
 const live = {
-  painted: [],        // {seq, captured, encoded, painted, capture_s}: the benchmark reads it
+  painted: [],        // per frame, epoch ms: captured, encoded, received, drawn, painted (benchmarks/live.py)
   history: [],        // {gap, x, y, width} of the frames with a point source
   runRows: new Map(), // "kind index sequence" -> the run table's row
   state: null,
@@ -80,41 +80,49 @@ function sendView() {
 // --- frames --------------------------------------------------------------------------------
 
 function showFrame(buffer) {
+  const received = performance.timeOrigin + performance.now();
   const length = new DataView(buffer).getUint32(0, true);
   const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, 4, length)));
   const [rows, cols] = header.preview_shape;
   const gray = new Uint8Array(buffer, 4 + length, rows * cols);
   const bits = new Uint8Array(buffer, 4 + length + rows * cols);
-  paint(gray, bits, rows, cols);
+  paint(gray, bits, rows, cols, header.stats.saturated_px > 0);
   drawOverlay(header);
   showFigures(header);
+  const drawn = performance.timeOrigin + performance.now();
   requestAnimationFrame(() => {
     const painted = performance.timeOrigin + performance.now();
     live.painted.push({
       seq: header.seq, captured: header.captured * 1000, encoded: header.encoded * 1000,
-      painted, capture_s: header.capture_s,
+      received, drawn, painted, capture_s: header.capture_s, camera_fps: header.camera_fps,
     });
     if (live.painted.length > 2000) live.painted.shift();
     live.paintTimes.push(painted);
-    while (live.paintTimes.length && live.paintTimes[0] < painted - 2000) live.paintTimes.shift();
+    while (live.paintTimes.length && live.paintTimes[0] < painted - 5000) live.paintTimes.shift();
     if (header.run === null) $("latency-ms").textContent = (painted - header.captured * 1000).toFixed(0);
     document.body.dataset.frames = String(live.painted.length);
     if (socket && socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify({ ack: header.seq }));
   });
 }
 
-function paint(gray, bits, rows, cols) {
+let image = null; // the ImageData painted into, kept while the preview's size stays
+let words = null;
+
+function paint(gray, bits, rows, cols, saturated) {
   const canvas = $("frame");
-  if (canvas.width !== cols || canvas.height !== rows) {
+  const context = canvas.getContext("2d");
+  if (canvas.width !== cols || canvas.height !== rows || image === null) {
     canvas.width = cols;
     canvas.height = rows;
+    image = context.createImageData(cols, rows);
+    words = new Uint32Array(image.data.buffer);
   }
-  const context = canvas.getContext("2d");
-  const image = context.createImageData(cols, rows);
-  const words = new Uint32Array(image.data.buffer);
   for (let i = 0; i < gray.length; i++) {
     const v = gray[i];
-    words[i] = bits[i >> 3] & (0x80 >> (i & 7)) ? 0xff0000ff : 0xff000000 | (v << 16) | (v << 8) | v;
+    words[i] = 0xff000000 | (v << 16) | (v << 8) | v;
+  }
+  if (saturated) {
+    for (let i = 0; i < gray.length; i++) if (bits[i >> 3] & (0x80 >> (i & 7))) words[i] = 0xff0000ff;
   }
   context.putImageData(image, 0, 0);
   $("no-frame").style.display = "none";
@@ -124,8 +132,12 @@ function drawOverlay(header) {
   const canvas = $("overlay");
   const frame = $("frame");
   const ratio = window.devicePixelRatio || 1;
-  canvas.width = Math.round(frame.clientWidth * ratio);
-  canvas.height = Math.round(frame.clientHeight * ratio);
+  const width = Math.round(frame.clientWidth * ratio);
+  const height = Math.round(frame.clientHeight * ratio);
+  if (canvas.width !== width || canvas.height !== height) {
+    canvas.width = width;
+    canvas.height = height;
+  }
   const context = canvas.getContext("2d");
   context.clearRect(0, 0, canvas.width, canvas.height);
   const source = header.source;
@@ -161,7 +173,8 @@ function showFigures(header) {
   $("frame-gap").textContent = fixed(header.gap_mm, 4);
   $("hist-full").textContent = stats.full_scale_adu;
   $("fps-page").textContent = fixed(pageRate(), 1);
-  if (header.camera_fps !== null) $("fps-camera").textContent = fixed(header.camera_fps, 1);
+  $("fps-camera").textContent = fixed(header.camera_fps, 1);
+  if (header.run) $("latency-ms").textContent = "–";
   drawHistogram(stats);
   const source = header.source;
   $("src-x-px").textContent = source ? fixed(source.x_px, 2) : "–";
