@@ -49,6 +49,7 @@ from zcam.config.profile import load_profile
 from zcam.rig.devices import ownership
 from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.live.analysis import frame_stats, point_source, preview
+from zcam.rig.live.feed import LiveFrame
 from zcam.rig.storage.runs import open_run, read_journal
 from zcam.sim.grbl import GrblEmulator
 
@@ -129,21 +130,29 @@ positions_mm = [[0.0, 0.0, 100.0]]
 weights = [100.0]
 """
 SLOW_MM_S, SLOW_ACCEL_MM_S2 = 1.0, 10.0
-SLOW_RATES = f"max_speed_mm_s = {SLOW_MM_S}\naccel_mm_s2 = {SLOW_ACCEL_MM_S2}\n"
+CREEP_MM_S = 0.2
+"""A move across the soft range at this speed (the controller homes at its own rates) lasts
+40 s: the command that makes it holds the port all that while."""
 FAST_HOMING = '"$24" = 600.0\n"$25" = 1200.0\n'
 
 
 def write_profile(
-    path: Path, port: str, *, n_positions: int = 8, time_scale: float = 1.0, slow: bool = False
+    path: Path,
+    port: str,
+    *,
+    n_positions: int = 8,
+    time_scale: float = 1.0,
+    speed_mm_s: float | None = None,
 ) -> Path:
     """The bench profile on `port`; `time_scale` stretches the virtual camera's 5 ms exposure
-    (a run's frames then take their time without saturating), `slow` the stage's rates."""
+    (a run's frames then take their time without saturating); `speed_mm_s` sets the stage's
+    speed (with SLOW_ACCEL_MM_S2, and fast homing) instead of the profile's default."""
+    rates = homing = ""
+    if speed_mm_s is not None:
+        rates = f"max_speed_mm_s = {speed_mm_s}\naccel_mm_s2 = {SLOW_ACCEL_MM_S2}\n"
+        homing = FAST_HOMING
     text = PROFILE.format(
-        port=port,
-        n_positions=n_positions,
-        time_scale=time_scale,
-        rates=SLOW_RATES if slow else "",
-        homing=FAST_HOMING if slow else "",
+        port=port, n_positions=n_positions, time_scale=time_scale, rates=rates, homing=homing
     )
     path.write_text(text, encoding="utf-8")
     return path
@@ -192,13 +201,14 @@ class SimServe:
         self.process.communicate(timeout=30)
 
 
-def slow_emulator(tmp_path: Path) -> GrblEmulator:
-    """The bench's emulator in this process at 1 mm/s, resetting when its port opens."""
-    template = write_profile(tmp_path / "template.toml", "/dev/null", slow=True)
+def slow_emulator(tmp_path: Path, speed_mm_s: float) -> tuple[GrblEmulator, Path]:
+    """The bench's emulator in this process at `speed_mm_s`, resetting when its port opens,
+    and the profile on its pty."""
+    template = write_profile(tmp_path / "template.toml", "/dev/null", speed_mm_s=speed_mm_s)
     settings = load_profile(template).stage
     emulator = GrblEmulator(grbl_emulator_settings(settings, auto_reset=True))
     emulator.start()
-    return emulator
+    return emulator, write_profile(tmp_path / "rig.toml", emulator.port, speed_mm_s=speed_mm_s)
 
 
 class Live:
@@ -272,8 +282,13 @@ class Page:
         try:
             return WebDriverWait(self.driver, WAIT_S, poll_frequency=0.05).until(check, what)
         except TimeoutException:
-            shown = dict(zip(SHOWN, self.texts(*SHOWN), strict=True))
-            pytest.fail(f"waited {WAIT_S} s for {what}; the page showed {shown}", pytrace=False)
+            pytest.fail(f"waited {WAIT_S} s for {what}; {self.describe()}", pytrace=False)
+
+    def describe(self) -> str:
+        """What the page shows and what its console said (for a failure's message)."""
+        shown = dict(zip(SHOWN, self.texts(*SHOWN), strict=True))
+        console = [entry["message"] for entry in self.driver.get_log("browser")]
+        return f"the page showed {shown}; its console: {console}"
 
     def click(self, element_id: str) -> None:
         script = "return document.getElementById(arguments[0]).disabled"
@@ -336,6 +351,7 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Iterator[webdriver.Chro
     for flag in CHROMIUM_FLAGS:
         options.add_argument(flag)
     options.add_argument(f"--user-data-dir={tmp_path_factory.mktemp('chromium')}")
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     driver = webdriver.Chrome(options=options, service=Service(str(CHROMEDRIVER)))
     yield driver
     driver.quit()
@@ -431,6 +447,57 @@ def test_a_taken_address_is_refused_in_one_line_before_any_device_opens() -> Non
     assert refusal.startswith(f"zcam: --host 0.0.0.0 --port {port}: cannot listen there (")
     log = os.environ.get("ZCAM_SIM_TRUE_GAP_LOG", "")
     assert log and not Path(log).exists()  # no simulated stage was opened (and closed)
+
+
+def _wait_for(condition: Callable[[], bool], what: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not condition():
+        assert time.monotonic() < deadline, f"waited {WAIT_S} s for {what}"
+        time.sleep(0.01)
+
+
+def test_a_followed_run_is_shown_from_its_creation_to_its_end_each_frame_verified(
+    tmp_path: Path,
+) -> None:
+    """The follower keeps following a run that is created but not yet started (its lock is
+    held), hands over each frame as its journal line appears, checked against its sha256, and
+    stops once the lock is let go; a frame whose chunk does not match is listed, not shown."""
+    from zcam.rig.live.follow import RunFollower
+    from zcam.rig.plan import checked_plan
+    from zcam.rig.storage.runs import RunWriter, chunk_path
+
+    profile = load_profile("sim-point")
+    plan = checked_plan(profile)
+    run = tmp_path / "run"
+    shown: list[LiveFrame] = []
+    writer = RunWriter.create(run, profile, plan, (20, 30), np.dtype(np.uint16))
+    follower = RunFollower(run, shown.append, lambda: None)
+    follower.start()
+    try:
+        _wait_for(lambda: follower.progress()["status"] == "created", "the created run seen")
+        assert follower.following  # created, not started: it goes on
+        writer.begin_session("start", {})
+        rng = np.random.default_rng(5)
+        frames = [rng.integers(0, 4096, (20, 30), dtype=np.uint16) for _ in range(3)]
+        for event, frame in zip(plan.frames, frames, strict=False):
+            writer.write_frame(event, frame, {"commanded_mm": 5.0, "readback_mm": 5.0})
+        _wait_for(lambda: len(shown) == 3, "three frames shown")
+        writer.end_session("interrupted", "stopped")
+    finally:
+        writer.close()
+    _wait_for(lambda: not follower.following, "the end of the run seen")
+    assert [f.run.index for f in shown if f.run] == [e.index for e in plan.frames[:3]]
+    assert all(np.array_equal(f.pixels, frame) for f, frame in zip(shown, frames, strict=True))
+    assert follower.progress()["status"] == "interrupted"
+    assert follower.progress()["n_done"] == 3 and follower.progress()["problems"] == []
+    chunk = chunk_path(run / "frames.zarr", plan.frames[1].index)
+    chunk.write_bytes(bytes(len(chunk.read_bytes())))
+    again: list[LiveFrame] = []
+    second = RunFollower(run, again.append, lambda: None)
+    second.start()
+    _wait_for(lambda: not second.following, "the damaged run read")
+    assert [f.run.index for f in again if f.run] == [plan.frames[0].index, plan.frames[2].index]
+    assert second.progress()["problems"] == [f"frame {plan.frames[1].index}: checksum mismatch"]
 
 
 def simulator(profile: Path, reading_mm: float) -> Any:
@@ -590,7 +657,9 @@ def test_a_run_by_zcam_acquire_is_followed_frame_by_frame_and_stopped_from_the_p
             lambda: len(_shown_run_frames(page)) >= 2 or acquire.poll() is not None,
             "two frames of the run shown",
         )
-        assert acquire.poll() is None, acquire.communicate()[1]
+        if acquire.poll() is not None:
+            log = bench.live.log.read_text()[-3000:]
+            pytest.fail(f"the run ended first; {page.describe()}; zcam live said: {log}")
         keep_figure(page.screenshot(bench.folder / "following.png"), "live-following-a-run.png")
         page.request("btn-run-stop", "stopped")
         _, err = acquire.communicate(timeout=300)
@@ -655,8 +724,7 @@ class Watch:
 def test_stop_from_the_page_ends_a_long_move_within_the_deceleration(
     tmp_path: Path, browser: webdriver.Chrome, keep_figure: Callable[[Path, str], np.ndarray]
 ) -> None:
-    emulator = slow_emulator(tmp_path)
-    profile = write_profile(tmp_path / "rig.toml", emulator.port, slow=True)
+    emulator, profile = slow_emulator(tmp_path, SLOW_MM_S)
     live = Live(profile, tmp_path / "live.log")
     try:
         page = Page(browser, live.url)
@@ -697,9 +765,9 @@ def test_stop_from_the_page_ends_a_long_move_within_the_deceleration(
 def test_a_command_holding_the_port_is_only_stopped_from_the_page(
     tmp_path: Path, browser: webdriver.Chrome
 ) -> None:
-    emulator = slow_emulator(tmp_path)
-    profile = write_profile(tmp_path / "rig.toml", emulator.port, slow=True)
-    mover = zcam("stage", str(profile), "move", "4.0", "--home")
+    emulator, profile = slow_emulator(tmp_path, SLOW_MM_S)
+    creeping = write_profile(tmp_path / "creep.toml", emulator.port, speed_mm_s=CREEP_MM_S)
+    mover = zcam("stage", str(creeping), "move", "4.0", "--home")
     live: Live | None = None
     try:
         deadline = time.monotonic() + WAIT_S
@@ -782,3 +850,32 @@ def test_the_page_works_through_zcam_stage_serve(tmp_path: Path, browser: webdri
         if live is not None:
             assert live.close() == 130
         emulator.close()
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_the_bundled_simulated_rig_runs_its_emulator_inside_the_page(
+    tmp_path: Path, browser: webdriver.Chrome
+) -> None:
+    """`stage.port = "sim"`: no port to own; the page drives the emulator in its process and
+    its virtual camera renders at the emulated carriage."""
+    live = Live(Path("sim-point"), tmp_path / "live.log")
+    try:
+        page = Page(browser, live.url)
+        page.wait(
+            lambda: page.js("return document.getElementById('stage-mode').dataset.mode") == "sim",
+            "sim",
+        )
+        page.next_frame()
+        page.home()
+        assert page.text("stage-reading") == "12.0000"  # sim-point's home_position_mm
+        page.type("jog-step", "1.5")
+        page.request("btn-jog-minus", "jog -1.5000 mm")
+        page.stage_idle()
+        page.wait(lambda: page.text("stage-reading") == "10.5000", "at 10.5 mm")
+        assert page.text("stage-last") == "at 10.5000 mm"
+        page.next_frame()
+        page.wait(lambda: page.text("frame-stage") == "10.5000", "a frame taken at 10.5 mm")
+        assert page.request("btn-stop", "stopped at") == "stopped at 10.5000 mm"
+    finally:
+        assert live.close() == 130

@@ -12,7 +12,10 @@ Progress is the number of planned slots with a line over the plan's events; the 
 the pace of this session's frames (from their `written` times) times the slots left, once two
 frames of the session are in. The run's status is its record's, except that "running" with no
 process holding the run's lock means it was stopped without saying so ("interrupted", as
-`Run.status` says). Following ends once the run is no longer running and every line is read.
+`Run.status` says). Following goes on while a process holds the run's lock (from the moment the
+run is created, status "created", through a resume that has not yet said "running") and ends
+at the first poll that finds the lock free and no new line: every line was written before the
+lock was let go.
 """
 
 from __future__ import annotations
@@ -128,9 +131,10 @@ class RunFollower:
         """Read what is new; True once the run has ended and everything is read."""
         if not (self.path / "run.json").exists():
             return False
+        writing = lock_held(self.path)  # first: once it is free, every line is on disk
         record = read_record(self.path)
         status = str(record.get("status", "unknown"))
-        if status == "running" and not lock_held(self.path):
+        if status == "running" and not writing:
             status = "interrupted"
         with self._lock:
             self._record = record
@@ -153,7 +157,7 @@ class RunFollower:
             ]
         note = f"{len(self._slots)} of {len(record['plan']['events'])} frames"
         self._set(status=status, note=note, news=bool(new))
-        return status != "running" and not new
+        return not writing and not new
 
     def _show(self, folder: Folder, record: dict[str, Any], entry: dict[str, Any]) -> None:
         kind, index = entry["kind"], int(entry["index"])

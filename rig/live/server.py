@@ -259,8 +259,7 @@ async def _stream(session: LiveSession, websocket: WebSocket) -> None:
         while not receiver.done():
             subscriber.wake.clear()
             if feed.take_state(subscriber):
-                state = await run_in_threadpool(session.snapshot)
-                await websocket.send_text(json.dumps({"type": "state", "state": state}))
+                await websocket.send_text(await run_in_threadpool(_state_message, session))
             if (message := feed.take(subscriber)) is not None:
                 await websocket.send_bytes(message.data)
                 continue
@@ -274,6 +273,15 @@ async def _stream(session: LiveSession, websocket: WebSocket) -> None:
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await receiver  # its end (a disconnect, or this cancel) is not news
         feed.unsubscribe(subscriber)
+
+
+def _state_message(session: LiveSession) -> str:
+    """The session's state as the page's JSON message (an error in it is logged and shown)."""
+    try:
+        return json.dumps({"type": "state", "state": session.snapshot()})
+    except Exception as exc:
+        log.exception("could not describe the session's state")
+        return json.dumps({"type": "error", "error": f"{exc.__class__.__name__}: {exc}"})
 
 
 def listening_socket(host: str, port: int) -> socket.socket:

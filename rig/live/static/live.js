@@ -59,8 +59,12 @@ function connect() {
     setTimeout(connect, 1000);
   };
   socket.onmessage = (event) => {
-    if (typeof event.data === "string") showState(JSON.parse(event.data).state);
-    else showFrame(event.data);
+    if (typeof event.data !== "string") showFrame(event.data);
+    else {
+      const message = JSON.parse(event.data);
+      if (message.type === "state") showState(message.state);
+      else say(`server: ${message.error}`, false);
+    }
   };
 }
 
@@ -83,26 +87,32 @@ function showFrame(buffer) {
   const received = performance.timeOrigin + performance.now();
   const length = new DataView(buffer).getUint32(0, true);
   const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, 4, length)));
-  const [rows, cols] = header.preview_shape;
-  const gray = new Uint8Array(buffer, 4 + length, rows * cols);
-  const bits = new Uint8Array(buffer, 4 + length + rows * cols);
-  paint(gray, bits, rows, cols, header.stats.saturated_px > 0);
-  drawOverlay(header);
-  showFigures(header);
-  const drawn = performance.timeOrigin + performance.now();
-  requestAnimationFrame(() => {
-    const painted = performance.timeOrigin + performance.now();
-    live.painted.push({
-      seq: header.seq, captured: header.captured * 1000, encoded: header.encoded * 1000,
-      received, drawn, painted, capture_s: header.capture_s, camera_fps: header.camera_fps,
-    });
-    if (live.painted.length > 2000) live.painted.shift();
-    live.paintTimes.push(painted);
-    while (live.paintTimes.length && live.paintTimes[0] < painted - 5000) live.paintTimes.shift();
-    if (header.run === null) $("latency-ms").textContent = (painted - header.captured * 1000).toFixed(0);
-    document.body.dataset.frames = String(live.painted.length);
-    if (socket && socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify({ ack: header.seq }));
+  let drawn = received;
+  try {
+    const [rows, cols] = header.preview_shape;
+    const gray = new Uint8Array(buffer, 4 + length, rows * cols);
+    const bits = new Uint8Array(buffer, 4 + length + rows * cols);
+    paint(gray, bits, rows, cols, header.stats.saturated_px > 0);
+    drawOverlay(header);
+    showFigures(header);
+    drawn = performance.timeOrigin + performance.now();
+  } finally {
+    requestAnimationFrame(() => painted(header, received, drawn)); // the ack, whatever happened
+  }
+}
+
+function painted(header, received, drawn) {
+  const now = performance.timeOrigin + performance.now();
+  live.painted.push({
+    seq: header.seq, captured: header.captured * 1000, encoded: header.encoded * 1000,
+    received, drawn, painted: now, capture_s: header.capture_s, camera_fps: header.camera_fps,
   });
+  if (live.painted.length > 2000) live.painted.shift();
+  live.paintTimes.push(now);
+  while (live.paintTimes.length && live.paintTimes[0] < now - 5000) live.paintTimes.shift();
+  if (header.run === null) $("latency-ms").textContent = (now - header.captured * 1000).toFixed(0);
+  document.body.dataset.frames = String(live.painted.length);
+  if (socket && socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify({ ack: header.seq }));
 }
 
 let image = null; // the ImageData painted into, kept while the preview's size stays
