@@ -209,11 +209,6 @@ class FrameFeed:
             if subscriber in self._subscribers:
                 self._subscribers.remove(subscriber)
 
-    @property
-    def n_subscribers(self) -> int:
-        with self._lock:
-            return len(self._subscribers)
-
     def take(self, subscriber: Subscriber) -> Message | None:
         """The next message a page may be sent now (run frames first), or None."""
         with self._lock:
