@@ -186,15 +186,19 @@ class SimServe:
 
     def __init__(self) -> None:
         self.process = zcam("sim", "serve", "grbl", "--time-scale", "0.02")
-        assert self.process.stdout is not None
-        self.port = self.process.stdout.readline().strip()
-        assert self.port.startswith("/dev/"), self.port
-        with serial.Serial(self.port, 115200, timeout=10.0) as link:
-            banner = link.read_until(b"for help]\r\n")  # it resets as its port opens
-            assert banner.endswith(b"for help]\r\n"), banner
-            for line in BOARD_SETUP:
-                link.write(line.encode() + b"\r\n")
-                assert link.read_until(b"ok\r\n").endswith(b"ok\r\n"), line
+        try:
+            assert self.process.stdout is not None
+            self.port = self.process.stdout.readline().strip()
+            assert self.port.startswith("/dev/"), self.port
+            with serial.Serial(self.port, 115200, timeout=10.0) as link:
+                banner = link.read_until(b"for help]\r\n")  # it resets as its port opens
+                assert banner.endswith(b"for help]\r\n"), banner
+                for line in BOARD_SETUP:
+                    link.write(line.encode() + b"\r\n")
+                    assert link.read_until(b"ok\r\n").endswith(b"ok\r\n"), line
+        except BaseException:
+            self.close()
+            raise
 
     def close(self) -> None:
         self.process.terminate()
@@ -226,10 +230,9 @@ class Live:
         )
         assert self.process.stdout is not None
         self.url = self.process.stdout.readline().strip()
-        assert self.url.startswith("http://127.0.0.1:") and "/?token=" in self.url, (
-            self.url,
-            log.read_text(),
-        )
+        if not (self.url.startswith("http://127.0.0.1:") and "/?token=" in self.url):
+            self.close()
+            pytest.fail(f"zcam live printed {self.url!r}: {log.read_text()}", pytrace=False)
         self.base, self.token = self.url.split("/?token=")
 
     def close(self) -> int:
@@ -364,7 +367,11 @@ class Bench:
         self.folder = folder
         self.emulator = SimServe()
         self.profile = write_profile(folder / "rig.toml", self.emulator.port)
-        self.live = Live(self.profile, folder / "live.log")
+        try:
+            self.live = Live(self.profile, folder / "live.log")
+        except BaseException:
+            self.emulator.close()
+            raise
 
     def close(self) -> None:
         code = self.live.close()
@@ -725,8 +732,9 @@ def test_stop_from_the_page_ends_a_long_move_within_the_deceleration(
     tmp_path: Path, browser: webdriver.Chrome, keep_figure: Callable[[Path, str], np.ndarray]
 ) -> None:
     emulator, profile = slow_emulator(tmp_path, SLOW_MM_S)
-    live = Live(profile, tmp_path / "live.log")
+    live: Live | None = None
     try:
+        live = Live(profile, tmp_path / "live.log")
         page = Page(browser, live.url)
         page.home()
         home_mpos = emulator.position_mm()
@@ -756,7 +764,8 @@ def test_stop_from_the_page_ends_a_long_move_within_the_deceleration(
         shown_mm = float(page.text("stage-reading"))  # GRBL reports MPos to 0.001 mm
         assert shown_mm == pytest.approx(rest_mm, abs=0.001 / 2 + 1e-9)
     finally:
-        assert live.close() == 130
+        if live is not None:
+            assert live.close() == 130
         emulator.stop()
 
 
@@ -859,7 +868,7 @@ def test_the_bundled_simulated_rig_runs_its_emulator_inside_the_page(
 ) -> None:
     """`stage.port = "sim"`: no port to own; the page drives the emulator in its process and
     its virtual camera renders at the emulated carriage."""
-    live = Live(Path("sim-point"), tmp_path / "live.log")
+    live = Live(Path("sim-point"), tmp_path / "live.log")  # nothing else to clean up
     try:
         page = Page(browser, live.url)
         page.wait(
