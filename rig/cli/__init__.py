@@ -36,6 +36,7 @@ COMMANDS = (
     "plan",
     "acquire",
     "stage",
+    "live",
     "inspect",
     "export",
     "importing",
