@@ -27,7 +27,9 @@ The API (each function's docstring has its Parameters section):
 
 Errors: `InputError` (invalid input: a profile, an argument, a file) and `RigError` (a device
 or a run that failed; `AcquisitionStopped` keeps its frames and can be resumed).
-Conventions (units, axes, the model) are in docs/DESIGN.md.
+Conventions (units, axes, the model, the files on disk) are in the design contract, DESIGN.md,
+which ships inside the package: its path is
+`importlib.resources.files("zcam") / "docs" / "DESIGN.md"` (docs/DESIGN.md in the repository).
 """
 
 from __future__ import annotations

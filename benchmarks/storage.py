@@ -68,7 +68,7 @@ def main() -> None:
         verified_s = time.perf_counter() - start
         start = time.perf_counter()
         for k in range(args.frames):
-            (run_dir / "frames.zarr" / "c" / str(k) / "0" / "0").read_bytes()
+            (run_dir / "frames.zarr" / "0" / "c" / str(k) / "0" / "0").read_bytes()
         plain_s = time.perf_counter() - start
     watchdog = ReadWatchdog(lambda: (True, frames[0]), "bench")
     reads = 2000

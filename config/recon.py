@@ -12,8 +12,10 @@ default is 3e-4.
 relative over an iteration (recon.solvers), 0 to always run the budget. `bin` averages n × n
 pixels into one and `roi` = [x, y, width, height] (pixels of the full frame) crops to a region
 of interest first; the model then uses the binned pitch (recon.resample.SensorWindow).
-`scene_margin` widens the scene beyond the measurement laterally: voxels per side, or "auto" to
-hold every point whose shadow falls on the sensor at some gap (recon.reconstruct states the
+`scene_margin` widens the scene beyond the measurement laterally: voxels per side, "auto" (the
+default) for the field the measurement constrains well (every point whose shadow covers the
+measurement's centre at every gap), or "full" for every point whose shadow falls on the sensor
+at some gap, at several times the cost (recon.reconstruct and DESIGN.md §3 give the rule and the
 cost).
 """
 
@@ -40,7 +42,7 @@ class ReconSettings(Settings):
     tol: NonNegativeFloat = DEFAULT_TOL
     bin: PositiveInt = 1
     roi: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = None
-    scene_margin: Literal["auto"] | NonNegativeInt = "auto"
+    scene_margin: Literal["auto", "full"] | NonNegativeInt = "auto"
 
     def lambda_for(self, solver: str | None = None) -> float:
         """The profile's `lambda_rel`, or the default of `solver` (the profile's solver if None)."""

@@ -14,14 +14,25 @@ Two model paths (`ModelPath`, DESIGN.md §3):
 into the stack, or "all", or "farthest".
 
 The scene grid spans [depth_near, depth_far] with the measurement's pitches (`recon.grids`).
-Laterally it is the measurement's extent widened by `scene_margin` voxels on each side, or, with
-"auto", by as many as it takes to hold every point whose shadow falls on the measurement at
-some gap: a point at x̃ casts the mask's open cells, half-width R, over p̃ ∈ x̃ ± R·(1/D + 1/z),
-so the margin is ⌈R·(1/D_min + 1/z_min)/δ⌉ per axis (`auto_scene_margin`). That costs: at the
-paper's size (mseq-2-8 at 0.03 mm, 114×171 pixels, gaps and depths 5–10 mm) it is 200 voxels a
-side, a 514×571 scene instead of 114×171 (15× the voxels) and an FFT size of 128×640×750
-instead of 128×240×360 (5.6× the points, about 5× the time per iteration). The solver's λ is
-relative (`recon.solvers`).
+Laterally it is the measurement's extent widened by `scene_margin` voxels on each side, or by the
+margin of a named field (`SceneField`, DESIGN.md §3 "Scene extent"). A point at x̃ casts the
+mask's open cells, half-width R, over p̃ ∈ x̃ ± S with S = R·(1/D + 1/z), centred on x̃:
+
+- "auto" (the default): every point whose shadow covers the measurement's centre at every gap
+  and every depth of the scene, so that each frame sees at least half of the measurement lit
+  by it along each axis: x̃ within ±S_min of the centre, S_min = R·(1/D_max + 1/z_max), or the
+  measurement's own extent where that is wider; the margin is
+  max(0, ⌊S_min/δ − (N − 1)/2⌋) per axis (`auto_scene_margin`). A point beyond it lights less
+  than half of the measurement at the far gaps, and only a sliver of it near the field's edge.
+- "full": every point whose shadow reaches the measurement at some gap, ⌈S_max/δ⌉ a side with
+  S_max = R·(1/D_min + 1/z_min) (`full_scene_margin`). Its outer points are seen through a
+  sliver of their shadow on the nearest frames only, and it costs: at the README's example
+  (mseq-2-8 at 0.03 mm, 114×171 pixels, gaps and depths 5–10 mm) the full field is 200 voxels
+  a side (a 508×569 scene against 108×169, FFT size 125×625×750 against 125×216×360, about
+  5× the time per iteration), "auto" 45 and 15 (198×199, FFT size 125×320×375; the times are
+  in benchmarks/scene_margin.py).
+
+The solver's λ is relative (`recon.solvers`).
 
 Planning (`plan_problem`) computes the grids, the kernel shape and the FFT size L from the
 geometry alone; `estimate_resources` turns a plan into the peak memory and the time it will take
@@ -139,7 +150,11 @@ def _check_frames(frames: np.ndarray, geometry: StackGeometry) -> np.ndarray:
     return frames.astype(np.float32, copy=False)
 
 
-SceneMargin = Literal["auto"] | int
+SceneField = Literal["auto", "full"]
+"""The named scene fields: "auto" (well constrained, the default) and "full" (see the module
+docstring)."""
+SceneMargin = SceneField | int
+SCENE_FIELDS: tuple[SceneField, ...] = ("auto", "full")
 
 
 def open_half_extent_mm(mask: Mask) -> tuple[float, float]:
@@ -154,26 +169,68 @@ def open_half_extent_mm(mask: Mask) -> tuple[float, float]:
     return extents[0], extents[1]
 
 
-def auto_scene_margin(
+def shadow_half_width_voxels(
+    mask: Mask, measurement: MeasurementGrid, gap_mm: float, depth_mm: float
+) -> tuple[float, float]:
+    """(S_y, S_x) in voxels: the half-width R·(1/D + 1/z) of a point's shadow in p̃ at gap D
+    and depth z, per axis, over the grid pitch δ."""
+    reach = 1.0 / gap_mm + 1.0 / depth_mm
+    pitch = measurement.p_tilde_x.step
+    radius_y, radius_x = open_half_extent_mm(mask)
+    return radius_y * reach / pitch, radius_x * reach / pitch
+
+
+def full_scene_margin(
     mask: Mask, measurement: MeasurementGrid, depth_near_mm: float
 ) -> tuple[int, int]:
     """Voxels per side (y, x) that hold every point whose shadow reaches the measurement grid
     at some gap: ⌈R·(1/D_min + 1/z_min)/δ⌉ (see the module docstring)."""
-    reach = 1.0 / float(measurement.gaps_mm.min()) + 1.0 / depth_near_mm
-    pitch = measurement.p_tilde_x.step
-    return tuple(math.ceil(r * reach / pitch - 1e-9) for r in open_half_extent_mm(mask))
+    widths = shadow_half_width_voxels(
+        mask, measurement, float(measurement.gaps_mm.min()), depth_near_mm
+    )
+    return math.ceil(widths[0] - 1e-9), math.ceil(widths[1] - 1e-9)
+
+
+def auto_scene_margin(
+    mask: Mask, measurement: MeasurementGrid, depth_far_mm: float
+) -> tuple[int, int]:
+    """Voxels per side (y, x) that hold every point whose shadow covers the measurement's centre
+    at every gap and depth: max(0, ⌊R·(1/D_max + 1/z_max)/δ − (N − 1)/2⌋) (see the module
+    docstring)."""
+    widths = shadow_half_width_voxels(
+        mask, measurement, float(measurement.gaps_mm.max()), depth_far_mm
+    )
+    rows, cols = measurement.shape[1:]
+    return (
+        max(0, math.floor(widths[0] - (rows - 1) / 2 + 1e-9)),
+        max(0, math.floor(widths[1] - (cols - 1) / 2 + 1e-9)),
+    )
+
+
+def scene_margins(
+    mask: Mask,
+    measurement: MeasurementGrid,
+    depth_range_mm: tuple[float, float],
+    margin: SceneMargin,
+) -> tuple[int, int]:
+    """Voxels per side (y, x) of `margin`: a named field's, or the number on both axes."""
+    if margin == "auto":
+        return auto_scene_margin(mask, measurement, depth_range_mm[1])
+    if margin == "full":
+        return full_scene_margin(mask, measurement, depth_range_mm[0])
+    if isinstance(margin, int) and not isinstance(margin, bool) and margin >= 0:
+        return margin, margin
+    raise InputError(f"scene_margin: expected auto, full or a whole number ≥ 0, got {margin!r}")
 
 
 def margined_lateral_shape(
-    mask: Mask, measurement: MeasurementGrid, depth_near_mm: float, margin: SceneMargin
+    mask: Mask,
+    measurement: MeasurementGrid,
+    depth_range_mm: tuple[float, float],
+    margin: SceneMargin,
 ) -> tuple[int, int]:
-    """The measurement's lateral shape widened by `margin` voxels a side ("auto": see above)."""
-    if margin == "auto":
-        margins = auto_scene_margin(mask, measurement, depth_near_mm)
-    elif isinstance(margin, int) and margin >= 0:
-        margins = (margin, margin)
-    else:
-        raise InputError(f"scene_margin: expected auto or a whole number ≥ 0, got {margin!r}")
+    """The measurement's lateral shape widened by `scene_margins` voxels a side."""
+    margins = scene_margins(mask, measurement, depth_range_mm, margin)
     rows, cols = measurement.shape[1:]
     return rows + 2 * margins[0], cols + 2 * margins[1]
 
@@ -235,7 +292,9 @@ def plan_problem(
         geometry.drift_px,
         centre="common" if off_axis else "axis",
     )
-    lateral = scene_lateral_shape or margined_lateral_shape(mask, grid, depth_near_mm, scene_margin)
+    lateral = scene_lateral_shape or margined_lateral_shape(
+        mask, grid, (depth_near_mm, depth_far_mm), scene_margin
+    )
     scene = SceneGrid.for_measurement(grid, depth_near_mm, depth_far_mm, lateral)
     subset = ModelPath(model) == ModelPath.RESAMPLED and len(chosen) < len(geometry.gaps_mm)
     return ProblemPlan(

@@ -60,7 +60,7 @@ def _write_run(path):
 
 
 def _chunk(run_dir, index=DAMAGED):
-    return run_dir / "frames.zarr" / "c" / str(index) / "0" / "0"
+    return run_dir / "frames.zarr" / "0" / "c" / str(index) / "0" / "0"
 
 
 def _delete(run_dir):

@@ -67,7 +67,7 @@ def test_reconstruction_finds_every_ball_near_the_truth(demo):
         assert abs(dy) <= 1.5 and abs(dx) <= 1.5 and abs(dz) <= 2, ball
 
 
-def test_the_scene_holds_every_ball_with_the_pad_and_is_far_smaller_than_auto(demo):
+def test_the_scene_holds_every_ball_with_the_pad_and_is_smaller_than_auto(demo):
     """The demo reconstructs on the scene its truth needs, and says so; the volume's own grid
     (read back from the folder) holds every ball's edge with the promised voxels to spare."""
     from zcam.recon.evaluate import true_indices
@@ -78,7 +78,7 @@ def test_the_scene_holds_every_ball_with_the_pad_and_is_far_smaller_than_auto(de
     volume = open_volume(out / "volume")
     assert volume.summary["scene_margin"] == scene["margin_voxels"]
     assert list(volume.model_volume.shape) == scene["shape"]
-    assert scene["margin_voxels"] < scene["auto_margin_voxels"] // 10
+    assert scene["margin_voxels"] < scene["auto_margin_voxels"]
     profile = json.loads((out / "volume" / "summary.json").read_text())
     assert profile["scene_shape"] == scene["shape"]
     balls = np.array([b["centre_mm"] for b in json.loads((out / "demo.json").read_text())["balls"]])
@@ -91,7 +91,7 @@ def test_the_scene_holds_every_ball_with_the_pad_and_is_far_smaller_than_auto(de
         room = np.minimum(index, np.array(scene["shape"][1:]) - 1 - index)
         assert room.min() >= scene["pad_voxels"] - 1e-9, room
     assert f"--scene-margin {scene['margin_voxels']}" in result.stdout
-    assert f"auto would be {scene['auto_margin_voxels']} a side" in result.stdout
+    assert f"auto would be up to {scene['auto_margin_voxels']} a side" in result.stdout
 
 
 def _cyan_pixels(image):

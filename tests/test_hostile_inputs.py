@@ -74,8 +74,9 @@ MEMBERS = [
     JOURNAL_NAME,
     "truth.json",
     ".lock",
-    "frames.zarr/c/1/0/0",
-    "frames.zarr/c/2",
+    "frames.zarr/0/c/1/0/0",
+    "frames.zarr/0/c/2",
+    "frames.zarr/0",
     "frames.zarr",
 ]
 

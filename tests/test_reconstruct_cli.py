@@ -301,9 +301,9 @@ def test_dry_run_prints_the_estimate_and_writes_nothing(stack, capsys):
     printed = json.loads(capsys.readouterr().out)
     estimate = printed["estimate"]
     # L is next_fast_len of the kernel, N_k = N_i + N_t − 1 per axis, the scene widened by the
-    # auto margin ⌈R·(1/D_min + 1/z_min)/δ⌉ a side, R = 31 cells · 0.08 mm / 2.
-    margin = int(np.ceil(31 * 0.08 / 2 * (1 / 5.0 + 1 / 10.0) / (PITCH_MM / 10.0)))
-    scene = [8, 48 + 2 * margin, 64 + 2 * margin]
+    # auto margin ⌊R·(1/D_max + 1/z_max)/δ − (N − 1)/2⌋ a side, R = 31 cells · 0.08 mm / 2.
+    reach = 31 * 0.08 / 2 * (1 / 10.0 + 1 / 25.0) / (PITCH_MM / 10.0)
+    scene = [8, *(n + 2 * int(np.floor(reach - (n - 1) / 2)) for n in (48, 64))]
     assert estimate["scene_shape"] == scene
     assert estimate["fft_shape"] == [
         scipy.fft.next_fast_len(n + s - 1, real=True)
@@ -315,6 +315,12 @@ def test_dry_run_prints_the_estimate_and_writes_nothing(stack, capsys):
     line = capsys.readouterr().out.strip()
     assert "needs" in line and "scene 8×24×32" in line
     assert not any(p.name.startswith("dry") for p in stack.iterdir())
+    # The full field: ⌈R·(1/D_min + 1/z_min)/δ⌉ a side.
+    assert zcam([*argv, "--dry-run", *depths, "--scene-margin", "full", "--json"]) == 0
+    margin = int(np.ceil(31 * 0.08 / 2 * (1 / 5.0 + 1 / 10.0) / (PITCH_MM / 10.0)))
+    full = json.loads(capsys.readouterr().out)["estimate"]
+    assert full["scene_shape"] == [8, 48 + 2 * margin, 64 + 2 * margin]
+    assert full["time_s"] > estimate["time_s"] and full["peak_bytes"] > estimate["peak_bytes"]
 
 
 def test_an_estimate_beyond_the_free_memory_is_refused_with_a_binning_that_fits(
@@ -331,7 +337,8 @@ def test_an_estimate_beyond_the_free_memory_is_refused_with_a_binning_that_fits(
 
 @pytest.mark.slow
 def test_a_point_whose_shadow_reaches_the_sensor_only_at_near_gaps(tmp_path):
-    """Issue 16: found with the default scene margin, lost without it."""
+    """Issue 16: found with the full field, lost without a margin; issue 24: the default
+    field leaves it out (its shadow misses the measurement's centre at the far gaps)."""
     point = np.array([[0.42 * 12.0, 0.0, 12.0]])  # x̃ = 0.42, ỹ = 0, z = 12 mm
     gaps = inverse_gaps_mm(5.0, 10.0, 12)
     renderer = Renderer(mask_from_name("mseq-2-5", 0.08), SensorGeometry((48, 64), PITCH_MM))
@@ -351,7 +358,8 @@ def test_a_point_whose_shadow_reaches_the_sensor_only_at_near_gaps(tmp_path):
     argv = ["-q", "calibrate", str(tmp_path / "run"), "--ideal", "--out", str(tmp_path / "c.json")]
     assert zcam(argv) == 0
     found = {}
-    for name, extra in (("default", []), ("no-margin", ["--scene-margin", "0"])):
+    fields = (("full", ["--scene-margin", "full"]), ("no-margin", ["--scene-margin", "0"]))
+    for name, extra in fields:
         argv = [
             "-q",
             "reconstruct",
@@ -371,8 +379,10 @@ def test_a_point_whose_shadow_reaches_the_sensor_only_at_near_gaps(tmp_path):
         volume, grid = read_model(tmp_path / name)
         found[name] = locate_points(volume, grid, point)[0]
     # Seen only through the edge of its shadow on a few frames: within 2 voxels laterally.
-    assert found["default"].within(lateral_voxels=2, axial_voxels=1), found["default"]
+    assert found["full"].within(lateral_voxels=2, axial_voxels=1), found["full"]
     assert not found["no-margin"].found
+    default = workflow.prepare(tmp_path / "run", tmp_path / "c.json", depth_range_mm=(10.0, 25.0))
+    assert default.plan.scene.x_tilde_x.stop < 0.42
 
 
 def test_the_profile_recon_block_supplies_bin_roi_tol_and_margin(stack):

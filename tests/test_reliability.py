@@ -342,7 +342,7 @@ def test_disk_full_while_writing_a_frame_then_resume(tmp_path, mocker):
     calls = {"chunks": 0}
 
     def write_until_full(fd, data):
-        if "/frames.zarr/c/" in os.readlink(f"/proc/self/fd/{fd}"):
+        if "/frames.zarr/0/c/" in os.readlink(f"/proc/self/fd/{fd}"):
             calls["chunks"] += 1
             if calls["chunks"] == 4:
                 raise OSError(errno.ENOSPC, "No space left on device")

@@ -98,10 +98,10 @@ def test_frames_journal_and_record_round_trip(tmp_path):
 
 def test_frames_open_with_plain_zarr_one_chunk_per_frame(tmp_path):
     _write_all(tmp_path, _profile())
-    array = zarr.open_array(str(tmp_path / "run" / "frames.zarr"), mode="r")
+    array = zarr.open_array(str(tmp_path / "run" / "frames.zarr" / "0"), mode="r")
     assert (array.shape, array.chunks, array.dtype) == ((4, *SHAPE), (1, *SHAPE), np.uint16)
     np.testing.assert_array_equal(array[2], _frame(2))
-    assert sorted(p.name for p in (tmp_path / "run" / "frames.zarr" / "c").iterdir()) == [
+    assert sorted(p.name for p in (tmp_path / "run" / "frames.zarr" / "0" / "c").iterdir()) == [
         "0",
         "1",
         "2",
@@ -142,7 +142,7 @@ def test_a_torn_last_journal_line_is_ignored_and_cut_on_resume(tmp_path):
 def test_a_corrupted_chunk_is_reported_and_retaken(tmp_path):
     profile = _profile()
     plan = _write_all(tmp_path, profile)
-    array = zarr.open_array(str(tmp_path / "run" / "frames.zarr"), mode="r+")
+    array = zarr.open_array(str(tmp_path / "run" / "frames.zarr" / "0"), mode="r+")
     array[1] = _frame(99)
     assert open_run(tmp_path / "run").verify() == ["frame 1: checksum mismatch"]
     writer, retake = RunWriter.resume(tmp_path / "run", profile)
@@ -232,7 +232,7 @@ def test_inspect_reports_missing_and_corrupted_frames(tmp_path):
     assert summary["frames_done"] == 3
     assert summary["problems"] == ["1 planned frames missing: frame 3 (not taken)"]
     assert summary["max_readback_error_mm"] == pytest.approx(1e-4)
-    zarr.open_array(str(tmp_path / "run" / "frames.zarr"), mode="r+")[0] = _frame(50)
+    zarr.open_array(str(tmp_path / "run" / "frames.zarr" / "0"), mode="r+")[0] = _frame(50)
     assert "frame 0: checksum mismatch" in inspect_run(tmp_path / "run")["problems"]
 
 
@@ -245,7 +245,7 @@ def test_frame_writer_commits_in_order_each_chunk_before_its_line(tmp_path):
 
     def append_after_checking_the_chunk(entry):
         # Read back from disk, independently of the writer: the chunk is there before its line.
-        stored = zarr.open_array(str(tmp_path / "run" / ARRAY_NAMES[entry["kind"]]), mode="r")
+        stored = zarr.open_array(str(tmp_path / "run" / ARRAY_NAMES[entry["kind"]] / "0"), mode="r")
         assert frame_sha256(stored[entry["index"]], np.uint16) == entry["sha256"]
         seen.append(entry["sequence"])
         append(entry)
@@ -294,7 +294,7 @@ def test_an_all_zero_frame_is_stored_as_a_chunk_file_of_its_raw_bytes(tmp_path):
     event = plan.events[0]
     writer.write_frame(event, np.zeros(SHAPE, np.uint16), _info(event))
     writer.close()
-    chunk = tmp_path / "run" / "frames.zarr" / "c" / "0" / "0" / "0"
+    chunk = tmp_path / "run" / "frames.zarr" / "0" / "c" / "0" / "0" / "0"
     assert chunk.read_bytes() == bytes(2 * SHAPE[0] * SHAPE[1])
     assert open_run(tmp_path / "run").verify() == []
 
@@ -306,12 +306,12 @@ def test_a_run_with_compressed_chunks_still_resumes_through_zarr(tmp_path):
     writer = RunWriter.create(tmp_path / "run", profile, plan, SHAPE, np.uint16)
     writer.close()
     zarr.create_array(
-        store=str(tmp_path / "run" / "frames.zarr"),
+        store=str(tmp_path / "run" / "frames.zarr" / "0"),
         shape=(4, *SHAPE),
         chunks=(1, *SHAPE),
         dtype=np.uint16,
         fill_value=0,
-        dimension_names=("z", "y", "x"),
+        dimension_names=("frame", "y", "x"),
         overwrite=True,
     )
     writer, _ = RunWriter.resume(tmp_path / "run", profile)
@@ -329,7 +329,7 @@ def test_frames_zarr_attributes_carry_pitch_units_gaps_and_stage_readings(tmp_pa
     profile = _profile()
     plan = checked_plan(profile)
     writer = RunWriter.create(tmp_path / "run", profile, plan, SHAPE, np.uint16)
-    attrs = zarr.open_array(str(tmp_path / "run" / "frames.zarr"), mode="r").attrs.asdict()
+    attrs = zarr.open_array(str(tmp_path / "run" / "frames.zarr" / "0"), mode="r").attrs.asdict()
     assert attrs["pixel_pitch_mm"] == profile.sensor.pixel_pitch_mm
     assert attrs["scale"] == [1.0, profile.sensor.pixel_pitch_mm, profile.sensor.pixel_pitch_mm]
     assert attrs["units"]["x"] == attrs["units"]["y"] == "mm"
@@ -342,7 +342,7 @@ def test_frames_zarr_attributes_carry_pitch_units_gaps_and_stage_readings(tmp_pa
         writer.write_frame(event, _frame(event.sequence), _info(event))
     writer.end_session("failed", "stopped")
     writer.close()
-    array = zarr.open_array(str(tmp_path / "run" / "frames.zarr"), mode="r")
+    array = zarr.open_array(str(tmp_path / "run" / "frames.zarr" / "0"), mode="r")
     attrs = array.attrs.asdict()
     assert attrs["stage_mm"][1] is None and attrs["stage_mm"][3] is None
     for event in taken:

@@ -38,7 +38,7 @@ def _print_summary(summary: dict[str, Any]) -> None:
     print(
         f"scene: {'×'.join(map(str, scene['shape']))} voxels (z̃, ỹ, x̃), "
         f"--scene-margin {scene['margin_voxels']}: every ball with {scene['pad_voxels']} voxels "
-        f"to spare (the default auto would be {scene['auto_margin_voxels']} a side)"
+        f"to spare (the default auto would be up to {scene['auto_margin_voxels']} a side)"
     )
     outputs = summary["outputs"]
     print(

@@ -3,7 +3,7 @@
     zcam reconstruct RUN --calibration calibration.json --out VOLUME
         [--solver tikhonov|fista|tv] [--lambda X] [--iters N] [--tol T]
         [--planes all|farthest|i,j,k] [--depth-range-mm A B] [--model sensor|resampled]
-        [--kernel mask|psf] [--bin N] [--roi X Y W H] [--scene-margin auto|N]
+        [--kernel mask|psf] [--bin N] [--roi X Y W H] [--scene-margin auto|full|N]
         [--overwrite] [--dry-run] [--json]
     zcam reconstruct RUN [RUN …] --calibration C --out DIR --lambda-rel 0.001,0.003,0.01
         [--solver fista,tikhonov] [--model sensor,resampled] [--scheduler tcp://host:8786]
@@ -45,11 +45,13 @@ from zcam.rig.storage.outputs import check_output_folder
 log = logging.getLogger(__name__)
 
 SCENE_MARGIN_HELP = (
-    "voxels the scene extends past the measurement on each side, or auto: every point whose "
-    "shadow falls on the sensor at some gap, ⌈R·(1/D_min + 1/z_min)/δ⌉ (default: "
-    "recon.scene_margin, auto). Cost: at the paper's size (mseq-2-8 at 0.03 mm, 114×171 px, "
-    "5–10 mm) auto is 200 a side, a 514×571 scene (15× the voxels) and about 5× the time per "
-    "iteration; 0 is the measurement's own extent"
+    "how far the scene extends past the measurement on each side: auto (default, "
+    "recon.scene_margin), the field the measurement constrains well: every point whose shadow "
+    "covers the measurement's centre at every gap, ⌊R·(1/D_max + 1/z_max)/δ − (N−1)/2⌋ voxels "
+    "a side; full: every point whose shadow falls on the sensor at some gap, ⌈R·(1/D_min + "
+    "1/z_min)/δ⌉ a side; or N voxels (0: the measurement's own extent). Cost at the paper's "
+    "size (mseq-2-8 at 0.03 mm, 114×171 px, 5–10 mm): auto 45 and 15 a side, a 198×199 scene, "
+    "about 1.3× the time per iteration of 0; full 200 a side, 508×569, about 5×"
 )
 
 
@@ -74,15 +76,15 @@ def _names(option: str, text: str | None, allowed: tuple[str, ...]) -> list[str 
 
 
 def scene_margin(text: str) -> str | int:
-    """`auto` or a whole number of voxels ≥ 0."""
-    if text == "auto":
+    """`auto`, `full` or a whole number of voxels ≥ 0."""
+    if text in ("auto", "full"):
         return text
     try:
         value = int(text)
     except ValueError:
         value = -1
     if value < 0:
-        raise argparse.ArgumentTypeError(f"expected auto or a whole number ≥ 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected auto, full or a whole number ≥ 0, got {text!r}")
     return value
 
 
@@ -332,7 +334,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "recon.roi, the whole frame)",
     )
     parser.add_argument(
-        "--scene-margin", type=scene_margin, metavar="auto|N", help=SCENE_MARGIN_HELP
+        "--scene-margin", type=scene_margin, metavar="auto|full|N", help=SCENE_MARGIN_HELP
     )
     parser.add_argument(
         "--dry-run",

@@ -4,10 +4,15 @@
       run.json        the run record: schema_version, software version, the validated profile,
                       the expanded plan, array layout, firmware, sessions, status; replaced
                       atomically (write a temporary file, fsync, os.replace, fsync the folder)
-      frames.zarr/    Zarr v3 array (N, H, W), chunks (1, H, W), the frames' own dtype;
-                      slot k holds plan frame k (ascending gap); napari and dask open it directly.
+      frames.zarr/    an OME-Zarr 0.5 image (a Zarr v3 group; napari-ome-zarr and other NGFF
+                      readers open it, `ome_metadata`): its `ome` attributes give the axes
+                      (frame: the slot, y and x: space in millimetres), their scale and
+                      translation (pixel pitch; the optical axis at 0), and one dataset:
+        0/            the Zarr v3 array (N, H, W), chunks (1, H, W), the frames' own dtype,
+                      dimension names (frame, y, x); slot k holds plan frame k (ascending gap);
+                      dask opens it directly (`da.from_zarr("RUN/frames.zarr/0")`).
                       Chunks are uncompressed (the `bytes` codec, little-endian): the writer puts
-                      a frame's chunk file (c/k/0/0) on disk itself, exactly the bytes its
+                      a frame's chunk file (0/c/k/0/0) on disk itself, exactly the bytes its
                       checksum covers, and fsyncs it with its new folders
                       Its Zarr attributes describe it for napari and dask (`array_attributes`):
                       `pixel_pitch_mm`, `units`, a `scale` per axis (z in frames, y and x in mm),
@@ -19,6 +24,11 @@
                       chunk file has been fsync'd; `saturated_px` counts its pixels at or above
                       the sensor's full scale, 2^bit_depth − 1
       .lock           flock'd by the one process writing the run
+
+Record schema 2 is this layout. A schema 1 run (written before issue 24) has the bare arrays at
+frames.zarr/ and darks.zarr/ themselves (chunks frames.zarr/c/k/0/0), no OME metadata; it opens,
+verifies and resumes as it is, in its own layout (`array_parts` gives an array's place from the
+record's schema version, never from a path the record states).
 
 A new run folder is built as a hidden sibling (`.RUN.new-…`) and renamed to RUN once its record
 is on disk, so a kill at any moment leaves either no RUN or a RUN with its run.json. A folder
@@ -81,7 +91,11 @@ from zcam.rig.storage.limits import check_claim
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: each array is dataset "0" of an OME-Zarr image group; 1: the arrays are bare (read still)."""
+BARE_ARRAYS_SCHEMA = 1
+IMAGE_DATASET = "0"
+"""The array's path inside its OME-Zarr image group (record schema 2)."""
 RECORD_NAME = "run.json"
 JOURNAL_NAME = "journal.jsonl"
 TRUTH_NAME = "truth.json"
@@ -169,14 +183,18 @@ def _raw_chunks(array: zarr.Array) -> bool:
     )
 
 
-def chunk_parts(kind: str, index: int, ndim_rest: int = 2) -> tuple[str, ...]:
-    """Path of plane `index`'s chunk inside the run folder (Zarr v3's default c/index/0/0)."""
-    return (ARRAY_NAMES[kind], "c", str(index), *(["0"] * ndim_rest))
+def array_parts(record: dict[str, Any], kind: str) -> tuple[str, ...]:
+    """Where the `kind` array lies in the run folder, by the record's schema version:
+    frames.zarr/0 (schema 2: dataset "0" of an OME-Zarr image), frames.zarr (schema 1)."""
+    if record.get("schema_version") == BARE_ARRAYS_SCHEMA:
+        return (ARRAY_NAMES[kind],)
+    return (ARRAY_NAMES[kind], IMAGE_DATASET)
 
 
-def chunk_path(array_dir: Path, index: int, ndim_rest: int = 2) -> Path:
-    """File of plane `index` under Zarr v3's default chunk key encoding (c/index/0/0)."""
-    return array_dir.joinpath("c", str(index), *(["0"] * ndim_rest))
+def chunk_parts(array: tuple[str, ...], index: int, ndim_rest: int = 2) -> tuple[str, ...]:
+    """Path of plane `index`'s chunk inside the run folder, for the array at `array`
+    (`array_parts`): Zarr v3's default chunk key encoding, <array>/c/index/0/0."""
+    return (*array, "c", str(index), *(["0"] * ndim_rest))
 
 
 # --- the journal -------------------------------------------------------------------------------
@@ -349,11 +367,14 @@ def read_record(run_dir: Path) -> dict[str, Any]:
     return check_record(record, run_dir / RECORD_NAME)
 
 
-def _open_array(run_dir: Path, kind: str, mode: str, layout: dict[str, Any]) -> zarr.Array:
-    """The run's array of `kind`, refusing one that does not match the record's layout."""
-    where = run_dir / ARRAY_NAMES[kind] / "zarr.json"
+def _open_array(run_dir: Path, record: dict[str, Any], kind: str, mode: str) -> zarr.Array:
+    """The run's array of `kind` (at `array_parts`), refusing one that does not match the
+    record's layout."""
+    layout = record["arrays"][kind]
+    location = run_dir.joinpath(*array_parts(record, kind))
+    where = location / "zarr.json"
     try:
-        array = zarr.open_array(str(run_dir / ARRAY_NAMES[kind]), mode=mode)
+        array = zarr.open_array(str(location), mode=mode)
     except (Exception, RecursionError) as exc:
         raise InputError(f"{where}: cannot open the {kind} array ({exc})") from None
     shape, dtype = tuple(layout["shape"]), np.dtype(layout["dtype"])
@@ -496,7 +517,7 @@ class Run:
         """Read the frame of a journal line into `out`; the reason it is unusable, or None."""
         kind, index = entry["kind"], int(entry["index"])
         array = self.array(kind)
-        parts = chunk_parts(kind, index, array.ndim - 1)
+        parts = chunk_parts(array_parts(self.record, kind), index, array.ndim - 1)
         name = "/".join(parts)
         try:
             if _raw_chunks(array):
@@ -671,12 +692,12 @@ def open_run(path: str | Path) -> Run:
     by_slot = latest_by_slot(entries)
     order = sorted(by_slot, key=lambda slot: (slot[0] != "frame", slot[1]))
     arrays = record["arrays"]
-    darks = _open_array(run_dir, "dark", "r", arrays["dark"]) if arrays.get("dark") else None
+    darks = _open_array(run_dir, record, "dark", "r") if arrays.get("dark") else None
     return Run(
         run_dir,
         record,
         [by_slot[s] for s in order],
-        _open_array(run_dir, "frame", "r", arrays["frame"]),
+        _open_array(run_dir, record, "frame", "r"),
         darks,
         profile,
         journal_torn=torn,
@@ -700,8 +721,9 @@ def leftover_folder(path: Path) -> bool:
         folder = path / name
         if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
             return False
+        chunks = (folder / "c", folder / IMAGE_DATASET / "c")  # schema 1, schema 2
         if folder.is_dir() and any(
-            p.is_file() or p.is_symlink() for p in (folder / "c").rglob("*")
+            p.is_file() or p.is_symlink() for c in chunks for p in c.rglob("*")
         ):
             return False
     return True
@@ -827,8 +849,7 @@ class RunWriter:
         fsync_path(run_dir.absolute().parent)
         writer.path = folder.path = run_dir
         writer.arrays = {
-            kind: _open_array(run_dir, kind, "r+", layout)
-            for kind, layout in record["arrays"].items()
+            kind: _open_array(run_dir, record, kind, "r+") for kind in record["arrays"]
         }
         return writer
 
@@ -857,8 +878,7 @@ class RunWriter:
                 ) from None
             run = open_run(run_dir)
             arrays = {
-                kind: _open_array(run_dir, kind, "r+", layout)
-                for kind, layout in run.record["arrays"].items()
+                kind: _open_array(run_dir, run.record, kind, "r+") for kind in run.record["arrays"]
             }
             writer = cls(run_dir, run.record, arrays, folder)
             if run.journal_torn:
@@ -936,7 +956,7 @@ class RunWriter:
 
     def _write_chunk(self, kind: str, index: int, frame: np.ndarray) -> None:
         array = self.arrays[kind]
-        parts = chunk_parts(kind, index, array.ndim - 1)
+        parts = chunk_parts(array_parts(self.record, kind), index, array.ndim - 1)
         try:
             if _raw_chunks(array):
                 little = np.ascontiguousarray(frame, dtype=array.dtype.newbyteorder("<"))
@@ -990,7 +1010,7 @@ class RunWriter:
         The attributes only describe what the record and journal hold, so a failed write (a full
         disk) keeps the previous zarr.json whole and warns instead of failing the run."""
         for kind in self.record["arrays"]:
-            parts = (ARRAY_NAMES[kind], "zarr.json")
+            parts = (*array_parts(self.record, kind), "zarr.json")
             try:
                 meta = json.loads(self.folder.read(parts))
                 meta["attributes"] = array_attributes(self.record, kind, self.done)
@@ -1020,6 +1040,49 @@ def array_attributes(
         "gap_mm": [float(e["gap_mm"]) for e in events],
         "stage_mm": [None if t is None else t.get("stage_mm", t["readback_mm"]) for t in taken],
         "readback_mm": [None if t is None else t["readback_mm"] for t in taken],
+    }
+
+
+FRAME_AXES = ("frame", "y", "x")
+"""The dimension names of a run's arrays (record schema 2; schema 1 named them z, y, x)."""
+
+
+def ome_metadata(record: dict[str, Any], kind: str) -> dict[str, Any]:
+    """The `ome` attributes of the `kind` image group: OME-Zarr 0.5 multiscales with one
+    dataset, the array "0". Axes: `frame`, the slot (a custom type with no unit: the frames are
+    uniform in neither gap nor time; `gap_mm` in the array's attributes gives each slot's gap),
+    then y and x (space, millimetre), scaled by the pixel pitch and translated so that the
+    frame's centre, the optical axis, is at y = x = 0 (DESIGN.md §2's pixel convention)."""
+    pitch_mm = float(record["profile"]["sensor"]["pixel_pitch_mm"])
+    _, rows, cols = record["arrays"][kind]["shape"]
+    return {
+        "version": "0.5",
+        "multiscales": [
+            {
+                "name": ARRAY_NAMES[kind].removesuffix(".zarr"),
+                "axes": [
+                    {"name": "frame", "type": "frame"},
+                    {"name": "y", "type": "space", "unit": "millimeter"},
+                    {"name": "x", "type": "space", "unit": "millimeter"},
+                ],
+                "datasets": [
+                    {
+                        "path": IMAGE_DATASET,
+                        "coordinateTransformations": [
+                            {"type": "scale", "scale": [1.0, pitch_mm, pitch_mm]},
+                            {
+                                "type": "translation",
+                                "translation": [
+                                    0.0,
+                                    -(rows - 1) / 2 * pitch_mm,
+                                    -(cols - 1) / 2 * pitch_mm,
+                                ],
+                            },
+                        ],
+                    }
+                ],
+            }
+        ],
     }
 
 
@@ -1054,7 +1117,7 @@ def _new_record(
         },
         "arrays": {
             kind: {
-                "path": ARRAY_NAMES[kind],
+                "path": "/".join((ARRAY_NAMES[kind], IMAGE_DATASET)),
                 "shape": [counts[kind], *frame_shape],
                 "dtype": dtype.str,
             }
@@ -1064,14 +1127,18 @@ def _new_record(
         "sessions": [],
     }
     for kind in kinds:
-        zarr.create_array(
+        image = zarr.create_group(
             store=str(run_dir / ARRAY_NAMES[kind]),
+            attributes={"ome": ome_metadata(record, kind)},
+        )
+        image.create_array(
+            IMAGE_DATASET,
             shape=(counts[kind], *frame_shape),
             chunks=(1, *frame_shape),
             dtype=dtype,
             fill_value=0,
             compressors=None,
-            dimension_names=("z", "y", "x"),
+            dimension_names=FRAME_AXES,
             attributes=array_attributes(record, kind, {}),
         )
     return record

@@ -1,18 +1,31 @@
 """The figures of a volume folder: `projections.png` and `slices.png`, in millimetres.
 
-Both show the Cartesian density t on its (z, y, x) axes in mm, on one intensity scale per
-figure (0 to `vmax`, default the volume's maximum; a common `vmax` compares volumes), with a
-colourbar, and x and y at equal aspect. Where the true points are known
-(the demo's simulated scene), they are marked as open circles: in a projection all of them, in
-a slice or a slab only those within it (a slice: within `TRUTH_SLICE_VOXELS` voxels of its
-plane), so a circle never marks a point the panel cannot show.
+Both show the Cartesian density t on its (z, y, x) axes in mm, with a colourbar, and x and y at
+equal aspect. Where the true points are known (a simulated scene), they are marked as open cyan
+circles, named in a legend ("true position"): in a projection all of them, in a slice or a slab
+only those within it (a slice: within `TRUTH_SLICE_VOXELS` voxels of its plane), so a circle
+never marks a point the panel cannot show.
 
-- projections.png: maximum-intensity projections along z (x–y), y (x–z) and x (y–z).
-- slices.png: the three orthogonal slices through the brightest voxel, then a gallery of
-  contiguous depth slabs that together cover every plane, each panel the maximum over its slab
-  and titled with the slab's depth range, so every object shows in one panel of the gallery.
+Region shown. A volume's field can be far wider than what is in it (`--scene-margin full`
+reaches 40 mm across for balls within 9 mm), so the panels show the lateral region that holds
+signal (`signal_region`): the box around every pixel of the x–y projection at or above
+`SIGNAL_FRACTION` of its peak and every true point, widened by `SIGNAL_PAD` of its size a side
+(at least `SIGNAL_PAD_MIN_MM`), within the volume; all depths. A line under the title states the
+region shown and the volume's full extent.
+
+- projections.png: maximum-intensity projections along z (x–y), y (x–z) and x (y–z), on one
+  scale, 0 to `vmax` (default the volume's maximum; a common `vmax` compares volumes).
+- slices.png: the three orthogonal slices through the brightest voxel on that scale (the
+  colourbar's), then a gallery of contiguous depth slabs that together cover every plane, each
+  panel the maximum over its slab on its own scale, 0 to the slab's peak, which its title
+  gives as a percentage of the colourbar's top: a slab of dim balls shows them as clearly as
+  the slab of the brightest (one scale for all, the near slabs' denser balls left the rest
+  black), and the percentage says how dim they are.
 - comparison.png (a sweep's folder): the three projections of every volume of the sweep, one
-  row each, all on one intensity scale (the largest value of any of them).
+  row each, all on one intensity scale (the largest value of any of them); each row's title
+  gives its peak as a percentage of that scale, and a note says that a row of a few per cent
+  looks black on it (a smooth solver, Tikhonov, spreads its light over many more voxels than
+  FISTA's sparse solution, so its peak is a small fraction of theirs).
 
 Their layouts are fixed in inches (`MARGINS_IN`, the colourbar in the right margin): matplotlib's
 constrained layout measured every tick label before drawing, which took two thirds of the time
@@ -29,6 +42,8 @@ from typing import Any
 import numpy as np
 
 AxesMm = tuple[np.ndarray, np.ndarray, np.ndarray]
+Region = tuple[slice, slice]
+"""(rows, columns): the lateral part of a volume a figure shows."""
 GALLERY_DEPTHS = 12
 GALLERY_COLUMNS = 6
 TRUTH_SLICE_VOXELS = 2.0
@@ -41,9 +56,19 @@ _VIEWS = {
     "yz": (2, 1, 0),
 }
 _NAMES = ("z", "y", "x")
-MARGINS_IN = (0.75, 1.15, 0.6, 0.8)
-"""Left, right (the colourbar's room), bottom and top (the title's) margins of every figure."""
+MARGINS_IN = (0.75, 1.5, 0.6, 0.95)
+"""Left, right (the colourbar's room, its ticks and label), bottom and top (the title's and the
+note's) margins of every figure."""
 COLOURBAR_LABEL = "density t (a.u.)"
+COLOURBAR_FROM_RIGHT_IN = 1.3
+"""Where the colourbar starts, from the figure's right edge: its ticks and label fit after it."""
+SIGNAL_FRACTION = 0.05
+SIGNAL_PAD = 0.15
+SIGNAL_PAD_MIN_MM = 0.5
+DIM_ROW_FRACTION = 0.1
+"""A comparison row whose peak is under this fraction of the common scale looks black."""
+TRUTH_LABEL = "true position"
+TRUTH_STYLE = {"s": 60, "facecolors": "none", "edgecolors": "cyan", "linewidths": 1.0}
 
 
 def _edges(values: np.ndarray) -> tuple[float, float]:
@@ -56,6 +81,81 @@ def _extent(axes_mm: AxesMm, horizontal: int, vertical: int) -> tuple[float, flo
     return (*_edges(axes_mm[horizontal]), *_edges(axes_mm[vertical]))
 
 
+def _span(
+    axis_mm: np.ndarray, values: np.ndarray, truth: np.ndarray | None, pad_min_mm: float
+) -> slice:
+    """The index range along one axis that holds `values` (indices) and the `truth`
+    coordinates (mm), widened by `SIGNAL_PAD` of its size a side (at least `pad_min_mm`)."""
+    points = [axis_mm[values.min()], axis_mm[values.max()]] if values.size else []
+    if truth is not None and truth.size:
+        points += [float(truth.min()), float(truth.max())]
+    if not points:
+        return slice(0, axis_mm.size)
+    low, high = min(points), max(points)
+    pad = max(SIGNAL_PAD * (high - low), pad_min_mm)
+    first = int(np.searchsorted(axis_mm, low - pad, side="left"))
+    last = int(np.searchsorted(axis_mm, high + pad, side="right"))
+    return slice(max(first - 1, 0), min(last + 1, axis_mm.size))
+
+
+def signal_region(
+    projection_xy: np.ndarray, axes_mm: AxesMm, truth_mm: np.ndarray | None = None
+) -> Region:
+    """The (rows, columns) of the x–y projection that hold its signal: every pixel at or above
+    `SIGNAL_FRACTION` of its peak and every true point, widened (see the module docstring)."""
+    peak = float(projection_xy.max()) if projection_xy.size else 0.0
+    rows, cols = np.nonzero(projection_xy >= SIGNAL_FRACTION * peak) if peak > 0 else ([], [])
+    truth_y = None if truth_mm is None else truth_mm[:, 1]
+    truth_x = None if truth_mm is None else truth_mm[:, 0]
+    return (
+        _span(axes_mm[1], np.asarray(rows, dtype=int), truth_y, SIGNAL_PAD_MIN_MM),
+        _span(axes_mm[2], np.asarray(cols, dtype=int), truth_x, SIGNAL_PAD_MIN_MM),
+    )
+
+
+def _crop(volume: np.ndarray, axes_mm: AxesMm, region: Region) -> tuple[np.ndarray, AxesMm]:
+    rows, cols = region
+    return volume[:, rows, cols], (axes_mm[0], axes_mm[1][rows], axes_mm[2][cols])
+
+
+def _range_text(values: np.ndarray) -> str:
+    low, high = _edges(values)
+    return f"{low:.1f} to {high:.1f}"
+
+
+def _region_note(full_mm: AxesMm, shown_mm: AxesMm) -> str:
+    """The line under the title: the region shown and the volume's full extent."""
+    full = (
+        f"x {_range_text(full_mm[2])}, y {_range_text(full_mm[1])}, z {_range_text(full_mm[0])} mm"
+    )
+    if all(a.size == b.size for a, b in zip(full_mm, shown_mm, strict=True)):
+        return f"the whole volume: {full}"
+    return (
+        f"shown: x {_range_text(shown_mm[2])}, y {_range_text(shown_mm[1])} mm, where the "
+        f"signal is (≥ {SIGNAL_FRACTION:.0%} of the peak); the whole volume: {full}"
+    )
+
+
+def _note(figure: Any, text: str) -> None:
+    """A line (or two) under the title, in the top margin."""
+    figure.text(
+        0.5, 1 - 0.42 / figure.get_size_inches()[1], text, ha="center", va="top", fontsize=8.5
+    )
+
+
+def _truth_legend(figure: Any, marks: Any) -> None:
+    """The legend of the truth circles, at the top right, when a panel drew some."""
+    if marks is not None:
+        figure.legend(
+            [marks],
+            [TRUTH_LABEL],
+            loc="upper right",
+            bbox_to_anchor=(1 - 0.1 / figure.get_size_inches()[0], 1.0),
+            fontsize=9,
+            frameon=False,
+        )
+
+
 def _panel(
     axis: Any,
     image: np.ndarray,
@@ -63,7 +163,8 @@ def _panel(
     view: str,
     vmax: float,
     truth_mm: np.ndarray | None,
-) -> Any:
+) -> tuple[Any, Any]:
+    """Draw one panel; return its image and its truth circles (None when it has none)."""
     _, horizontal, vertical = _VIEWS[view]
     shown = axis.imshow(
         image,
@@ -79,18 +180,16 @@ def _panel(
         axis.invert_yaxis()  # depth grows downwards, away from the mask
     axis.set_xlabel(f"{_NAMES[horizontal]} (mm)")
     axis.set_ylabel(f"{_NAMES[vertical]} (mm)")
+    marks = None
     if truth_mm is not None and len(truth_mm):
         columns = {"x": 0, "y": 1, "z": 2}
-        axis.scatter(
+        marks = axis.scatter(
             truth_mm[:, columns[_NAMES[horizontal]]],
             truth_mm[:, columns[_NAMES[vertical]]],
-            s=60,
-            facecolors="none",
-            edgecolors="cyan",
-            linewidths=1.0,
-            label="truth",
+            label=TRUTH_LABEL,
+            **TRUTH_STYLE,
         )
-    return shown
+    return shown, marks
 
 
 def _grid(figure: Any, rows: int, columns: int, *, wspace: float, hspace: float) -> Any:
@@ -109,17 +208,22 @@ def _grid(figure: Any, rows: int, columns: int, *, wspace: float, hspace: float)
     )
 
 
-def _colourbar(figure: Any, shown: Any, share: float) -> None:
-    """The colourbar in the right margin, `share` of the panels' height, centred on them."""
+def _colourbar(figure: Any, shown: Any, share: float, beside: Any | None = None) -> None:
+    """The colourbar in the right margin: `share` of the height of the panel `beside` (a row's
+    axes), or of all the panels, centred on it."""
     width, height = figure.get_size_inches()
     _, _, bottom, top = MARGINS_IN
-    panels = 1 - (bottom + top) / height
+    if beside is None:
+        low, span = bottom / height, 1 - (bottom + top) / height
+    else:
+        box = beside.get_position()
+        low, span = box.y0, box.height
     axis = figure.add_axes(
         (
-            (width - 0.85) / width,
-            bottom / height + panels * (1 - share) / 2,
+            (width - COLOURBAR_FROM_RIGHT_IN) / width,
+            low + span * (1 - share) / 2,
             0.15 / width,
-            panels * share,
+            span * share,
         )
     )
     figure.colorbar(shown, cax=axis, label=COLOURBAR_LABEL)
@@ -159,6 +263,16 @@ def _pitch(values: np.ndarray) -> float:
     return float(values[1] - values[0]) if values.size > 1 else 0.0
 
 
+def _shown(
+    volume: np.ndarray, axes_mm: AxesMm, truth_mm: np.ndarray | None
+) -> tuple[np.ndarray, AxesMm, Region, str]:
+    """The part of the volume a figure shows (`signal_region`), its axes, its region, and the
+    note that says so."""
+    region = signal_region(volume.max(axis=0), axes_mm, truth_mm)
+    shown, shown_mm = _crop(volume, axes_mm, region)
+    return shown, shown_mm, region, _region_note(axes_mm, shown_mm)
+
+
 def write_projections(
     path: Path,
     volume: np.ndarray,
@@ -168,19 +282,25 @@ def write_projections(
     truth_mm: np.ndarray | None = None,
     vmax: float | None = None,
 ) -> None:
-    """Maximum-intensity projections of a (z, y, x) volume, with a colourbar, in one PNG."""
+    """Maximum-intensity projections of a (z, y, x) volume over the region holding signal,
+    with a colourbar, in one PNG."""
     from matplotlib.figure import Figure
 
     scale = _scale(volume, vmax)
+    shown, shown_mm, _, note = _shown(volume, axes_mm, truth_mm)
     figure = Figure(figsize=(15, 4.8))
     grid = _grid(figure, 1, 3, wspace=0.25, hspace=0.0)
+    legend = None
     for k, view in enumerate(_VIEWS):
         axis = figure.add_subplot(grid[0, k])
         collapsed = _VIEWS[view][0]
-        shown = _panel(axis, volume.max(axis=collapsed), axes_mm, view, scale, truth_mm)
+        image, marks = _panel(axis, shown.max(axis=collapsed), shown_mm, view, scale, truth_mm)
+        legend = legend or marks
         axis.set_title(f"maximum over {_NAMES[collapsed]}")
-    _colourbar(figure, shown, 0.9)
+    _colourbar(figure, image, 0.9)
     _title(figure, title)
+    _note(figure, note)
+    _truth_legend(figure, legend)
     figure.savefig(path, dpi=110)
 
 
@@ -194,37 +314,53 @@ def write_slices(
     vmax: float | None = None,
     depths: int = GALLERY_DEPTHS,
 ) -> None:
-    """Orthogonal slices through the brightest voxel, then the maxima of contiguous depth slabs."""
+    """Orthogonal slices through the brightest voxel, then the maxima of contiguous depth
+    slabs, each on its own scale (see the module docstring), over the region holding signal."""
     from matplotlib.figure import Figure
 
     scale = _scale(volume, vmax)
     peak, slabs = slice_positions(volume, depths)
+    shown, shown_mm, region, note = _shown(volume, axes_mm, truth_mm)
+    # The brightest voxel is in the region (its column of the x–y projection is the peak).
+    local = (peak[0], peak[1] - region[0].start, peak[2] - region[1].start)
     rows = 1 + -(-len(slabs) // GALLERY_COLUMNS)
     figure = Figure(figsize=(3.0 * GALLERY_COLUMNS, 3.0 * rows))
     grid = _grid(figure, rows, GALLERY_COLUMNS, wspace=0.3, hspace=0.45)
+    legend = None
     for k, view in enumerate(_VIEWS):
         axis = figure.add_subplot(grid[0, 2 * k : 2 * k + 2])
         sliced = _VIEWS[view][0]
-        image = np.take(volume, peak[sliced], axis=sliced)
+        image = np.take(shown, local[sliced], axis=sliced)
         position = float(axes_mm[sliced][peak[sliced]])
         reach = TRUTH_SLICE_VOXELS * _pitch(axes_mm[sliced])
         near = _truth_within(truth_mm, sliced, position - reach, position + reach)
-        shown = _panel(axis, image, axes_mm, view, scale, near)
+        shown_image, marks = _panel(axis, image, shown_mm, view, scale, near)
+        legend = legend or marks
+        top_row = axis
         axis.set_title(f"{_NAMES[sliced]} = {position:.3f} mm (brightest voxel)")
     half = _pitch(axes_mm[0]) / 2
     for n, slab in enumerate(slabs):
         axis = figure.add_subplot(grid[1 + n // GALLERY_COLUMNS, n % GALLERY_COLUMNS])
         near_mm, far_mm = float(axes_mm[0][slab[0]]), float(axes_mm[0][slab[-1]])
         inside = _truth_within(truth_mm, 0, near_mm - half, far_mm + half)
-        _panel(axis, volume[slab[0] : slab[-1] + 1].max(axis=0), axes_mm, "xy", scale, inside)
-        label = (
-            f"max over z {near_mm:.2f}–{far_mm:.2f} mm"
-            if len(slab) > 1
-            else f"z = {near_mm:.2f} mm"
+        image = shown[slab[0] : slab[-1] + 1].max(axis=0)
+        slab_peak = float(image.max())
+        _, marks = _panel(
+            axis, image, shown_mm, "xy", slab_peak if slab_peak > 0 else scale, inside
         )
-        axis.set_title(label, fontsize=9)
-    _colourbar(figure, shown, 0.6)
+        legend = legend or marks
+        depths_text = (
+            f"z {near_mm:.2f}–{far_mm:.2f} mm" if len(slab) > 1 else f"z = {near_mm:.2f} mm"
+        )
+        axis.set_title(f"{depths_text}, peak {100 * slab_peak / scale:.3g} %", fontsize=9)
+    _colourbar(figure, shown_image, 1.0, beside=top_row)
     _title(figure, title)
+    _note(
+        figure,
+        f"{note}\nTop: slices on the colourbar's scale. Below: each depth slab's maximum on its "
+        "own scale, 0 to its peak (in % of the colourbar's top)",
+    )
+    _truth_legend(figure, legend)
     figure.savefig(path, dpi=90)
 
 
@@ -234,24 +370,71 @@ def max_projections(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     return first, second, third
 
 
-ComparisonRow = tuple[str, tuple[np.ndarray, np.ndarray, np.ndarray], AxesMm]
+Projections = tuple[np.ndarray, np.ndarray, np.ndarray]
+ComparisonRow = tuple[str, Projections, AxesMm] | tuple[str, Projections, AxesMm, np.ndarray | None]
+"""(title, `max_projections`, axes in mm[, true points (K, 3) as (x, y, z) mm])."""
+
+
+def _axes_key(axes_mm: AxesMm) -> tuple[tuple[int, float, float], ...]:
+    return tuple((a.size, float(a[0]), float(a[-1])) for a in axes_mm)
+
+
+def _comparison_regions(rows: list[ComparisonRow]) -> list[Region]:
+    """Each row's `signal_region`, the union over the rows on the same axes (a sweep of one
+    run's settings), so that they show the same field."""
+    regions = []
+    for _, images, axes_mm, *truth in rows:
+        regions.append(signal_region(images[0], axes_mm, truth[0] if truth else None))
+    union: dict[tuple[tuple[int, float, float], ...], Region] = {}
+    for row, region in zip(rows, regions, strict=True):
+        key = _axes_key(row[2])
+        if key in union:
+            old = union[key]
+            region = (
+                slice(min(old[0].start, region[0].start), max(old[0].stop, region[0].stop)),
+                slice(min(old[1].start, region[1].start), max(old[1].stop, region[1].stop)),
+            )
+        union[key] = region
+    return [union[_axes_key(row[2])] for row in rows]
 
 
 def comparison_figure(rows: list[ComparisonRow]) -> Any:
-    """One row of projections per (title, `max_projections`, axes in mm), on one scale."""
+    """One row of projections per `ComparisonRow`, on one scale, over the region holding
+    signal; each row's title gives its peak as a percentage of the scale."""
     from matplotlib.figure import Figure
 
-    scale = max((float(image.max()) for _, images, _ in rows for image in images), default=0.0)
+    peaks = [max(float(image.max()) for image in row[1]) for row in rows]
+    scale = max(peaks, default=0.0)
     scale = scale if scale > 0 else 1.0
-    figure = Figure(figsize=(15, 0.6 + 3.4 * len(rows)))
+    figure = Figure(figsize=(15, 0.9 + 3.4 * len(rows)))
     grid = _grid(figure, len(rows), 3, wspace=0.25, hspace=0.35)
-    for row, (title, images, axes_mm) in enumerate(rows):
-        for k, (view, image) in enumerate(zip(_VIEWS, images, strict=True)):
+    legend, notes = None, set()
+    regions = _comparison_regions(rows)
+    for row, ((title, images, axes_mm, *truth), region, peak) in enumerate(
+        zip(rows, regions, peaks, strict=True)
+    ):
+        ys, xs = region
+        cropped = (images[0][ys, xs], images[1][:, xs], images[2][:, ys])
+        shown_mm = (axes_mm[0], axes_mm[1][ys], axes_mm[2][xs])
+        notes.add(_region_note(axes_mm, shown_mm))
+        share = f"peak {100 * peak / scale:.3g} %"
+        if peak < DIM_ROW_FRACTION * scale:
+            share += ", black at this scale"
+        for k, (view, image) in enumerate(zip(_VIEWS, cropped, strict=True)):
             axis = figure.add_subplot(grid[row, k])
-            shown = _panel(axis, image, axes_mm, view, scale, None)
-            axis.set_title(f"{title}: maximum over {_NAMES[_VIEWS[view][0]]}", fontsize=9)
+            shown, marks = _panel(axis, image, shown_mm, view, scale, truth[0] if truth else None)
+            legend = legend or marks
+            label = f"{title} ({share}): " if k == 0 else ""
+            axis.set_title(f"{label}maximum over {_NAMES[_VIEWS[view][0]]}", fontsize=9)
     _colourbar(figure, shown, 0.6)
     _title(figure, "one intensity scale across the sweep")
+    region_text = notes.pop() if len(notes) == 1 else "each row the region holding its signal"
+    _note(
+        figure,
+        "0 to the largest value of any volume; each row's peak is a % of it, and a row of a few %"
+        f" looks black here (its own projections.png has its own scale)\n{region_text}",
+    )
+    _truth_legend(figure, legend)
     return figure
 
 

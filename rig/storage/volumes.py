@@ -8,12 +8,20 @@
       slices.png            orthogonal slices through the brightest voxel and a depth gallery
       summary.json          solver, iterations, objective history, timings, grids
 
-Each array's attributes give its axes with names, units, offsets and pitches (`axes`), and the
-group carries OME-NGFF 0.5 `multiscales` metadata (scale and translation per axis), so viewers
-place the Cartesian volume in millimetres. The folder is written under a temporary name and
+Each array's attributes give its axes with names, units, offsets and pitches (`axes`), and its
+dimension names are those axes' names; the group is an OME-Zarr 0.5 image whose one dataset is
+`cartesian` (axes z, y, x of type space in millimetres, scale and translation per axis), so NGFF
+readers (napari-ome-zarr, ome-zarr-models) open it and place the volume in millimetres. The folder is written under a temporary name and
 renamed when complete, so a failure never leaves a half-written OUT; an existing OUT is refused,
 or with `overwrite` replaced only once the new one is complete (`rig.storage.outputs`), so a
 failure or an interrupt mid-way leaves the old volume as it was.
+
+summary.json names the run and the calibration it came from (`run`, `calibration`) relative to
+the volume folder itself (schema version 2), so the folder and its inputs can move together and
+be read from any working folder; `open_volume` makes them absolute again against the folder. An
+absolute path is kept; a relative one not found beside the folder (a version 1 file, written
+relative to the working folder of the time) is kept as written. In memory (`summary`) they are
+absolute.
 
 `Reconstruction` is what such a folder holds, in memory: `Reconstruction.write(OUT)` writes one
 and `open_volume(OUT)` reads one back.
@@ -22,6 +30,7 @@ and `open_volume(OUT)` reads one back.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +44,32 @@ from zcam.recon.grids import Axis, SceneGrid
 from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
 from zcam.rig.storage.volume_figures import AxesMm, write_projections, write_slices
 
-SUMMARY_SCHEMA_VERSION = 1
+SUMMARY_SCHEMA_VERSION = 2
+"""2: `run` and `calibration` relative to the volume folder; 1: relative to the working folder."""
+SUMMARY_PATH_KEYS = ("run", "calibration")
+
+
+def _relative_paths(summary: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """`summary` with its input paths relative to `folder` (see the module docstring)."""
+    return {
+        key: os.path.relpath(os.path.abspath(value), os.path.abspath(folder))
+        if key in SUMMARY_PATH_KEYS and isinstance(value, str)
+        else value
+        for key, value in summary.items()
+    }
+
+
+def _absolute_paths(summary: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """`summary` with its input paths absolute again (see the module docstring)."""
+    out = dict(summary)
+    for key in SUMMARY_PATH_KEYS:
+        value = out.get(key)
+        if not isinstance(value, str) or not value or Path(value).is_absolute():
+            continue
+        beside = folder / value
+        if beside.exists() or not Path(value).exists():
+            out[key] = os.path.abspath(beside)
+    return out
 
 
 def _axis_entry(name: str, unit: str, values: np.ndarray) -> dict[str, Any]:
@@ -182,7 +216,7 @@ def open_volume(folder: str | Path) -> Reconstruction:
         axes_mm=(_axis_values(axes[0]), _axis_values(axes[1]), _axis_values(axes[2])),
         model_volume=np.asarray(model[...]),
         scene_grid=grid,
-        summary=summary,
+        summary=_absolute_paths(summary, folder),
     )
 
 
@@ -215,7 +249,11 @@ def write_volume_folder(
             ("cartesian", cartesian, cartesian_records),
         ):
             array = group.create_array(
-                name, shape=data.shape, dtype=np.float32, chunks=(1, *data.shape[1:])
+                name,
+                shape=data.shape,
+                dtype=np.float32,
+                chunks=(1, *data.shape[1:]),
+                dimension_names=[record["name"] for record in records],
             )
             array[...] = data.astype(np.float32, copy=False)
             array.attrs["axes"] = records
@@ -225,7 +263,7 @@ def write_volume_folder(
         payload = {
             "schema": "zcam.reconstruction",
             "schema_version": SUMMARY_SCHEMA_VERSION,
-            **summary,
+            **_relative_paths(summary, out),
         }
         (staging / "summary.json").write_text(
             json.dumps(payload, indent=2, default=_jsonable) + "\n"

@@ -15,10 +15,10 @@ In order, each step through the same Python API as its own command:
 
 The demo knows its scene, so it reconstructs on a scene that holds every ball with
 `TRUTH_PAD_VOXELS` to spare (`--scene-margin N` with N from `truth_scene`: 8 a side on the
-bundled rig) instead of the command's default `auto`, which holds every point whose shadow could
-reach the sensor (200 a side here, a 15× larger scene and about 5× the time per iteration, for
-a scene that has nothing out there). Its summary says which scene it used, and what `auto` would
-have been.
+bundled rig) instead of the command's default `auto`, the field the measurement constrains well
+(45 and 15 a side here, about 1.3× the time per iteration, for a scene that has nothing out
+there). Its summary says which scene it used, and what `auto` would have been (its larger
+margin of the two axes).
 
 The profiles used are written to DIR/profiles, so every step can be rerun by hand. `--quick`
 uses 16 positions and 20 iterations (for CI); the full demo the profile's 64 positions and its
@@ -41,7 +41,7 @@ from zcam.config.errors import InputError
 from zcam.config.profile import Profile, load_profile
 from zcam.config.sim import SpheresScene
 from zcam.recon.evaluate import locate_points
-from zcam.recon.reconstruct import auto_scene_margin
+from zcam.recon.reconstruct import scene_margins
 from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows.acquire import acquire
 from zcam.rig.workflows.calibrate import calibrate, write_report
@@ -135,7 +135,7 @@ def truth_scene(
         below = (axis.start - np.min(centre - reach)) / axis.step
         above = (np.max(centre + reach) - end) / axis.step
         beyond = max(beyond, int(np.ceil(max(below, above, 0.0))))
-    auto = auto_scene_margin(setup.mask, setup.plan.measurement, setup.depth_range_mm[0])
+    auto = scene_margins(setup.mask, setup.plan.measurement, setup.depth_range_mm, "auto")
     return {
         "margin_voxels": beyond + pad_voxels,
         "pad_voxels": pad_voxels,

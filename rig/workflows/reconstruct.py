@@ -49,6 +49,7 @@ from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
 from zcam.recon.masks import Mask, mask_from_settings
 from zcam.recon.reconstruct import (
+    SCENE_FIELDS,
     MachineRates,
     ModelPath,
     OperatorCache,
@@ -201,9 +202,16 @@ def check_options(
     ):
         raise InputError(f"roi: expected four whole numbers x y width height, got {roi_px!r}")
     if scene_margin is not None and not (
-        scene_margin == "auto" or (isinstance(scene_margin, int) and scene_margin >= 0)
+        scene_margin in SCENE_FIELDS
+        or (
+            isinstance(scene_margin, int)
+            and not isinstance(scene_margin, bool)
+            and scene_margin >= 0
+        )
     ):
-        raise InputError(f"scene_margin: expected auto or a whole number ≥ 0, got {scene_margin!r}")
+        raise InputError(
+            f"scene_margin: expected auto, full or a whole number ≥ 0, got {scene_margin!r}"
+        )
 
 
 def as_calibration(source: Calibration | str | Path) -> tuple[Calibration, Path | None]:
@@ -504,10 +512,12 @@ def reconstruct(
         (x, y, width, height): the region of interest in pixels of the full frame, before
         binning. Default: ``recon.roi``, else the whole frame.
     scene_margin
-        Voxels the scene extends beyond the measurement on each side laterally, or ``"auto"``:
-        enough to hold every point whose shadow falls on the sensor at some gap (at the
-        paper's size 200 a side, 15× the scene voxels and about 5× the time per iteration).
-        Default: ``recon.scene_margin``.
+        Voxels the scene extends beyond the measurement on each side laterally, or a field:
+        ``"auto"``, the field the measurement constrains well (every point whose shadow covers
+        the measurement's centre at every gap; at the paper's size 45 and 15 voxels a side,
+        about 1.3× the time per iteration of 0), or ``"full"``, every point whose shadow
+        falls on the sensor at some gap (200 a side there, 15× the scene voxels and about 5×
+        the time per iteration). Default: ``recon.scene_margin`` (``"auto"``).
     progress
         Show the solver's progress bar on stderr.
     allow_damaged
@@ -605,8 +615,8 @@ def execute(
     cartesian, axes_mm = cartesian_volume(result.volume, scene)
     summary = {
         "title": f"{run.path.name}: {setup.solver}, λ_rel {setup.lambda_rel:g}, {setup.model} model",
-        "run": str(run.path),
-        "calibration": str(setup.calibration_path) if setup.calibration_path else None,
+        "run": os.path.abspath(run.path),
+        "calibration": os.path.abspath(setup.calibration_path) if setup.calibration_path else None,
         "solver": setup.solver,
         "lambda_rel": setup.lambda_rel,
         "lambda_abs": result.lambda_abs,
