@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
             ),
             "comparison_8_rows": (
                 lambda: volume_figures.write_comparison(folder / "c.png", rows),
-                ((15, 0.6 + 3.4 * len(rows)), 90),
+                ((15, 0.9 + 3.4 * len(rows)), 90),
             ),
         }
         for name, (draw, (size_in, dpi)) in drawings.items():

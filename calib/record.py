@@ -78,7 +78,19 @@ def _resolved_against(folder: Path, path_text: str) -> str:
 
 @dataclass
 class Calibration:
-    """A calibration of the rig from a point-source stack (see the module docstring)."""
+    """A calibration of the rig from a point-source stack: per position k the stage reading
+    `stage_mm[k]`, true gap `gaps_mm[k]`, scale, drift (dx, dy) pixels, residual and flags, and
+    the smooth models fitted to them (`scale_model`: D = D0 + g·s; `drift_model`), with the
+    sensor's pixel pitch and frame shape (see the module docstring).
+
+    Get one with `zcam.calibrate(run, source_depth_mm=...)` from a point-source run,
+    `Calibration.read("calibration.json")` from a file, or `ideal_calibration` (exact gaps, no
+    drift; `zcam calibrate --ideal`). `write(path)` saves it (run paths relative to the file).
+
+    Main methods: `gap_mm_at(stage_mm)` and `drift_px_at(gap_mm)` evaluate the models where a
+    reconstruction needs them; `usable` marks the positions the models were fitted to;
+    `to_dict`/`from_dict` are the JSON form.
+    """
 
     stage_mm: np.ndarray
     gaps_mm: np.ndarray

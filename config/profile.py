@@ -56,7 +56,20 @@ class ProfileError(InputError):
 
 
 class Profile(Settings):
-    """Every settings block of one rig."""
+    """Every settings block of one rig, validated: a frozen pydantic model.
+
+    Get one with `zcam.load_profile(name_or_path)` (a bundled profile such as ``"sim"``, or a
+    TOML file; every problem is one line of a `ProfileError`), or from a run: `Run.profile`
+    is the profile it was acquired with. `zcam config show NAME` prints one with its defaults.
+
+    Blocks: `mask` (pattern, cell pitch), `sensor` (pixel pitch, shape, bit depth), `geometry`
+    (the nominal gap at stage zero and gap per stage mm), `plan` (gap range, positions, spacing,
+    darks), `stage` (controller kind, port, soft limits, homing), `camera`, `sim` (the
+    simulated rig's scene, noise and imperfections; None on a bench) and `recon` (defaults of
+    `zcam.reconstruct`: depth range, solver, λ, iterations, binning, scene field).
+    `model_dump(mode="json")` is the form a run record keeps; `model_copy(update=...)` changes a
+    block (validated again by `validate_profile`).
+    """
 
     description: Text = ""
     mask: MaskSettings = MSequenceMask()

@@ -427,7 +427,21 @@ def describe_damage(damage: list[Damage], limit: int = 4) -> str:
 
 @dataclass
 class Run:
-    """A run folder opened for reading (`open_run`)."""
+    """A run folder opened for reading: its record, journal, arrays and profile.
+
+    Get one with `zcam.open_run(path)`, or as `zcam.acquire` and `zcam.import_stack` return it.
+    It holds `record` (run.json: schema version, plan, status, sessions), `journal` (the last
+    line of each slot: index, gap, stage reading, checksum), `frames` and `darks` (the Zarr
+    arrays, opened read-only) and `profile` (validated again).
+
+    Main methods: `completed()` stacks the finished frames in slot order (`completed("dark")`
+    the darks), each checked against its checksum; `verified(allow_damaged=False)` checks every
+    planned frame and returns the run (refusing a damaged one with `DamagedRun`, or leaving
+    its bad frames out, listed in `skipped`); `verify()` lists problems without raising;
+    `missing()` the planned frames never taken. `gaps_mm`, `stage_mm` and `readback_mm` give
+    each completed frame's planned gap, stage reading and read-back; `status` is run.json's,
+    or "interrupted" for a run killed while acquiring.
+    """
 
     path: Path
     record: dict[str, Any]

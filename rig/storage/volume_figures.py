@@ -36,6 +36,7 @@ matplotlib is imported only when a figure is drawn, and never changes the caller
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,9 @@ GALLERY_COLUMNS = 6
 TRUTH_SLICE_VOXELS = 2.0
 """A true point is marked on a slice when it lies within this many voxels of the slice plane."""
 COLOURMAP = "magma"
+PROJECTIONS_DPI = 110
+GALLERY_DPI = 90
+"""The resolution of slices.png and comparison.png."""
 _VIEWS = {
     # view: (axis collapsed or sliced, horizontal axis, vertical axis)
     "xy": (0, 2, 1),
@@ -273,17 +277,16 @@ def _shown(
     return shown, shown_mm, region, _region_note(axes_mm, shown_mm)
 
 
-def write_projections(
-    path: Path,
+def projections_figure(
     volume: np.ndarray,
     axes_mm: AxesMm,
     title: str,
     *,
     truth_mm: np.ndarray | None = None,
     vmax: float | None = None,
-) -> None:
+) -> Any:
     """Maximum-intensity projections of a (z, y, x) volume over the region holding signal,
-    with a colourbar, in one PNG."""
+    with a colourbar (the figure of `write_projections`)."""
     from matplotlib.figure import Figure
 
     scale = _scale(volume, vmax)
@@ -301,10 +304,10 @@ def write_projections(
     _title(figure, title)
     _note(figure, note)
     _truth_legend(figure, legend)
-    figure.savefig(path, dpi=110)
+    return figure
 
 
-def write_slices(
+def write_projections(
     path: Path,
     volume: np.ndarray,
     axes_mm: AxesMm,
@@ -312,10 +315,25 @@ def write_slices(
     *,
     truth_mm: np.ndarray | None = None,
     vmax: float | None = None,
-    depths: int = GALLERY_DEPTHS,
 ) -> None:
+    """`projections_figure` as a PNG."""
+    projections_figure(volume, axes_mm, title, truth_mm=truth_mm, vmax=vmax).savefig(
+        path, dpi=PROJECTIONS_DPI
+    )
+
+
+def slices_figure(
+    volume: np.ndarray,
+    axes_mm: AxesMm,
+    title: str,
+    *,
+    truth_mm: np.ndarray | None = None,
+    vmax: float | None = None,
+    depths: int = GALLERY_DEPTHS,
+) -> Any:
     """Orthogonal slices through the brightest voxel, then the maxima of contiguous depth
-    slabs, each on its own scale (see the module docstring), over the region holding signal."""
+    slabs, each on its own scale (see the module docstring), over the region holding signal
+    (the figure of `write_slices`)."""
     from matplotlib.figure import Figure
 
     scale = _scale(volume, vmax)
@@ -361,7 +379,22 @@ def write_slices(
         "own scale, 0 to its peak (in % of the colourbar's top)",
     )
     _truth_legend(figure, legend)
-    figure.savefig(path, dpi=90)
+    return figure
+
+
+def write_slices(
+    path: Path,
+    volume: np.ndarray,
+    axes_mm: AxesMm,
+    title: str,
+    *,
+    truth_mm: np.ndarray | None = None,
+    vmax: float | None = None,
+    depths: int = GALLERY_DEPTHS,
+) -> None:
+    """`slices_figure` as a PNG."""
+    figure = slices_figure(volume, axes_mm, title, truth_mm=truth_mm, vmax=vmax, depths=depths)
+    figure.savefig(path, dpi=GALLERY_DPI)
 
 
 def max_projections(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -379,7 +412,7 @@ def _axes_key(axes_mm: AxesMm) -> tuple[tuple[int, float, float], ...]:
     return tuple((a.size, float(a[0]), float(a[-1])) for a in axes_mm)
 
 
-def _comparison_regions(rows: list[ComparisonRow]) -> list[Region]:
+def _comparison_regions(rows: Sequence[ComparisonRow]) -> list[Region]:
     """Each row's `signal_region`, the union over the rows on the same axes (a sweep of one
     run's settings), so that they show the same field."""
     regions = []
@@ -398,7 +431,7 @@ def _comparison_regions(rows: list[ComparisonRow]) -> list[Region]:
     return [union[_axes_key(row[2])] for row in rows]
 
 
-def comparison_figure(rows: list[ComparisonRow]) -> Any:
+def comparison_figure(rows: Sequence[ComparisonRow]) -> Any:
     """One row of projections per `ComparisonRow`, on one scale, over the region holding
     signal; each row's title gives its peak as a percentage of the scale."""
     from matplotlib.figure import Figure
@@ -438,6 +471,6 @@ def comparison_figure(rows: list[ComparisonRow]) -> Any:
     return figure
 
 
-def write_comparison(path: Path, rows: list[ComparisonRow]) -> None:
+def write_comparison(path: Path, rows: Sequence[ComparisonRow]) -> None:
     """`comparison_figure(rows)` as a PNG."""
-    comparison_figure(rows).savefig(path, dpi=90)
+    comparison_figure(rows).savefig(path, dpi=GALLERY_DPI)

@@ -131,6 +131,8 @@ class Reconstruction:
     `volume` is the density t on (z, y, x) axes `axes_mm` (mm; zero outside the frustum the
     stack sees); `model_volume` is the mass of t″ per voxel of `scene_grid` (z̃, ỹ, x̃), what
     the solver returns; `summary` holds the solver, λ, iterations, objective history, timings.
+    `truth_mm` (K, 3) as (x, y, z) in mm: the scene's true points where they are known (a
+    simulated run), marked in the figures and kept in summary.json's `truth_mm`.
     """
 
     volume: np.ndarray
@@ -138,6 +140,7 @@ class Reconstruction:
     model_volume: np.ndarray
     scene_grid: SceneGrid
     summary: dict[str, Any] = field(default_factory=dict)
+    truth_mm: np.ndarray | None = None
 
     def write(
         self,
@@ -150,9 +153,11 @@ class Reconstruction:
         """Write the volume folder (see the module docstring); refuse an existing one unless
         `overwrite`, which replaces it once the new one is complete.
 
-        `truth_mm` (K, 3) as (x, y, z) in mm marks known points in the figures; `vmax` puts
-        several volumes' figures on one intensity scale.
+        `truth_mm` (K, 3) as (x, y, z) in mm marks known points in the figures (default: the
+        reconstruction's own `truth_mm`); `vmax` puts several volumes' figures on one intensity
+        scale.
         """
+        truth = self.truth_mm if truth_mm is None else truth_mm
         write_volume_folder(
             Path(folder),
             model_volume=self.model_volume,
@@ -160,7 +165,7 @@ class Reconstruction:
             cartesian=self.volume,
             axes_mm=self.axes_mm,
             summary={**self.summary, "out": str(folder)},
-            truth_mm=None if truth_mm is None else np.asarray(truth_mm, dtype=np.float64),
+            truth_mm=None if truth is None else np.asarray(truth, dtype=np.float64),
             vmax=vmax,
             overwrite=overwrite,
         )
@@ -211,12 +216,14 @@ def open_volume(folder: str | Path) -> Reconstruction:
         raise InputError(f"{folder}: not a readable volume folder (model, cartesian: not arrays)")
     grid = SceneGrid(*(Axis(a["offset"], a["pitch"], a["count"]) for a in _axis_records(model)))
     axes = _axis_records(cartesian)
+    truth = summary.get("truth_mm")
     return Reconstruction(
         volume=np.asarray(cartesian[...]),
         axes_mm=(_axis_values(axes[0]), _axis_values(axes[1]), _axis_values(axes[2])),
         model_volume=np.asarray(model[...]),
         scene_grid=grid,
         summary=_absolute_paths(summary, folder),
+        truth_mm=None if truth is None else np.asarray(truth, dtype=np.float64).reshape(-1, 3),
     )
 
 
@@ -264,6 +271,7 @@ def write_volume_folder(
             "schema": "zcam.reconstruction",
             "schema_version": SUMMARY_SCHEMA_VERSION,
             **_relative_paths(summary, out),
+            **({} if truth_mm is None else {"truth_mm": truth_mm.tolist()}),
         }
         (staging / "summary.json").write_text(
             json.dumps(payload, indent=2, default=_jsonable) + "\n"

@@ -45,6 +45,8 @@ import numpy as np
 
 from zcam.calib.record import Calibration
 from zcam.config.errors import InputError
+from zcam.config.profile import Profile
+from zcam.config.sim import PointsScene, SpheresScene
 from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
 from zcam.recon.masks import Mask, mask_from_settings
@@ -648,7 +650,21 @@ def execute(
         model_volume=result.volume,
         scene_grid=scene,
         summary=summary,
+        truth_mm=simulated_truth_mm(run.profile),
     )
+
+
+def simulated_truth_mm(profile: Profile) -> np.ndarray | None:
+    """The (x, y, z) mm centres of the profile's simulated points or balls when its frames are
+    renders of them (the virtual camera), else None: what the figures mark as the truth."""
+    scene = profile.sim.scene if profile.sim is not None else None
+    if profile.camera.kind != "sim":
+        return None
+    if isinstance(scene, SpheresScene):
+        return np.asarray(scene.centres_mm, dtype=np.float64).reshape(-1, 3)
+    if isinstance(scene, PointsScene):
+        return np.asarray(scene.positions_mm, dtype=np.float64).reshape(-1, 3)
+    return None
 
 
 CARTESIAN_CHUNK_PLANES = 8

@@ -307,7 +307,8 @@ def _write_comparison(
     rows = []
     for (run, setting), outcome in zip(labels, outcomes, strict=True):
         volume = open_volume(outcome["out"])
-        rows.append((f"{run} / {setting}", max_projections(volume.volume), volume.axes_mm))
+        title = f"{run} / {setting}"
+        rows.append((title, max_projections(volume.volume), volume.axes_mm, volume.truth_mm))
     write_comparison(path, rows)
 
 
