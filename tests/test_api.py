@@ -62,6 +62,15 @@ def test_the_readme_example_runs_and_finds_every_ball(readme_run):
     assert all(report.within(1.5, 2) for report in reports), reports
     calibration = zcam.Calibration.read(folder / "calibration.json")
     assert calibration.kind == "measured" and calibration.usable.all()
+    # Issue 24: the default scene is the well-constrained field, not the full one, and the
+    # figures know the simulated balls.
+    from zcam.rig.workflows.reconstruct import prepare
+
+    inputs = (folder / "scene-run", folder / "calibration.json")
+    assert list(volume.model_volume.shape) == list(prepare(*inputs).plan.scene.shape)
+    full = prepare(*inputs, scene_margin="full").plan.scene.shape
+    assert np.prod(volume.model_volume.shape) * 4 < np.prod(full)
+    np.testing.assert_array_equal(volume.truth_mm, np.asarray(centres))
 
 
 def _site_with_pypi_namesakes(site: Path) -> str:

@@ -140,3 +140,32 @@ def test_a_dim_comparison_row_says_it_looks_black_and_marks_the_truth(volume):
     texts = " ".join(t.get_text() for t in _texts(figure))
     assert "looks black here" in texts and TRUTH_LABEL in texts
     _nothing_clipped(figure, renderer)
+
+
+def test_a_simulated_runs_balls_are_its_truth_and_a_bench_run_has_none():
+    import tomllib
+
+    from zcam.config.camera import OpenCVCamera
+    from zcam.config.profile import PROFILE_DIR, load_profile
+    from zcam.rig.workflows.reconstruct import simulated_truth_mm
+
+    bundled = tomllib.loads((PROFILE_DIR / "sim.toml").read_text(encoding="utf-8"))
+    expected = np.asarray(bundled["sim"]["scene"]["centres_mm"])
+    sim = load_profile("sim")
+    np.testing.assert_array_equal(simulated_truth_mm(sim), expected)
+    # Frames from a real camera are not renders of the profile's [sim.scene].
+    bench = sim.model_copy(update={"camera": OpenCVCamera(source="frames/%03d.png")})
+    assert simulated_truth_mm(bench) is None
+
+
+def test_the_truth_travels_with_the_volume_folder(volume, tmp_path):
+    from zcam.recon.grids import Axis, SceneGrid
+    from zcam.rig.storage.volumes import Reconstruction, open_volume
+
+    grid = SceneGrid(*(Axis(0.0, 0.1, n) for n in SHAPE))
+    Reconstruction(volume, AXES_MM, volume, grid, {"title": "t"}, truth_mm=TRUTH_MM).write(
+        tmp_path / "vol"
+    )
+    np.testing.assert_array_equal(open_volume(tmp_path / "vol").truth_mm, TRUTH_MM)
+    Reconstruction(volume, AXES_MM, volume, grid, {"title": "t"}).write(tmp_path / "none")
+    assert open_volume(tmp_path / "none").truth_mm is None
