@@ -97,3 +97,14 @@ def test_the_fields_nest_between_the_measurement_and_full(mask):
     assert shapes[0][1:] == SENSOR
     assert all(a < b for a, b in zip(shapes[0][1:], shapes["auto"][1:], strict=True))
     assert all(a < b for a, b in zip(shapes["auto"][1:], shapes["full"][1:], strict=True))
+
+
+def test_the_help_offers_the_full_field_with_its_cost(capsys):
+    from zcam.rig.cli import main as zcam
+
+    with pytest.raises(SystemExit):
+        zcam(["reconstruct", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--scene-margin auto|full|N" in text
+    assert "full: every point whose shadow falls on the sensor at some gap" in text
+    assert "508×569, about 5×" in text

@@ -24,8 +24,9 @@ region shown and the volume's full extent.
 - comparison.png (a sweep's folder): the three projections of every volume of the sweep, one
   row each, all on one intensity scale (the largest value of any of them); each row's title
   gives its peak as a percentage of that scale, and a note says that a row of a few per cent
-  looks black on it (a smooth solver, Tikhonov, spreads its light over many more voxels than
-  FISTA's sparse solution, so its peak is a small fraction of theirs).
+  looks black on it (Tikhonov's solution is smooth, spread over many voxels, and at a large λ
+  shrunk towards zero: its peak can be a few per cent of FISTA's sparse one), and that its own
+  projections.png shows it on its own scale.
 
 Their layouts are fixed in inches (`MARGINS_IN`, the colourbar in the right margin): matplotlib's
 constrained layout measured every tick label before drawing, which took two thirds of the time
@@ -143,7 +144,7 @@ def _region_note(full_mm: AxesMm, shown_mm: AxesMm) -> str:
 def _note(figure: Any, text: str) -> None:
     """A line (or two) under the title, in the top margin."""
     figure.text(
-        0.5, 1 - 0.42 / figure.get_size_inches()[1], text, ha="center", va="top", fontsize=8.5
+        0.5, 1 - 0.36 / figure.get_size_inches()[1], text, ha="center", va="top", fontsize=8.5
     )
 
 
