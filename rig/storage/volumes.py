@@ -1,7 +1,7 @@
 """Reconstruction outputs on disk: a Zarr volume store, projection images and a summary.
 
     OUT/
-      volume.zarr/          Zarr v3 group that napari and dask open directly
+      volume.zarr/          an OME-Zarr 0.5 image (a Zarr v3 group): napari and dask open it
         model               (z̃, ỹ, x̃) float32: mass of t″ per voxel of the scene grid
         cartesian           (z, y, x) float32: density t on a Cartesian grid in mm
       projections.png       maximum-intensity projections (xy, xz, yz) of `cartesian`, mm axes
@@ -11,10 +11,11 @@
 Each array's attributes give its axes with names, units, offsets and pitches (`axes`), and its
 dimension names are those axes' names; the group is an OME-Zarr 0.5 image whose one dataset is
 `cartesian` (axes z, y, x of type space in millimetres, scale and translation per axis), so NGFF
-readers (napari-ome-zarr, ome-zarr-models) open it and place the volume in millimetres. The folder is written under a temporary name and
-renamed when complete, so a failure never leaves a half-written OUT; an existing OUT is refused,
-or with `overwrite` replaced only once the new one is complete (`rig.storage.outputs`), so a
-failure or an interrupt mid-way leaves the old volume as it was.
+readers (napari-ome-zarr; ome-zarr-models validates it) place the volume in millimetres. The
+folder is written under a temporary name and renamed when complete, so a failure never leaves a
+half-written OUT; an existing OUT is refused, or with `overwrite` replaced only once the new one
+is complete (`rig.storage.outputs`), so a failure or an interrupt mid-way leaves the old volume
+as it was.
 
 summary.json names the run and the calibration it came from (`run`, `calibration`) relative to
 the volume folder itself (schema version 2), so the folder and its inputs can move together and
