@@ -10,9 +10,9 @@ The runs are the README's: `sim-point` (calibration), `sim` (the five balls), 64
 114 × 171 pixels, calibrated. The iterations are timed on the assembled problem, setup excluded,
 each margin in turn and the round repeated (best of `--repeats`, so a load change hits all
 three); the ratio is each margin's time over margin 0's, timed in the same rounds. The whole
-reconstructions run once each with an empty kernel cache (`ZCAM_CACHE_DIR` set to a temporary
-folder), as on a first run: kernel, eigenvalue setup, 50 iterations, Cartesian resampling and
-the figures.
+reconstructions run once each, after an untimed one that pays for the first calls, with an empty
+kernel cache (`ZCAM_CACHE_DIR` set to a temporary folder), as on a first run: kernel, eigenvalue
+setup, 50 iterations, Cartesian resampling and the figures.
 """
 
 from __future__ import annotations
@@ -54,6 +54,13 @@ def main(argv: list[str] | None = None) -> int:
         from zcam.rig.workflows.reconstruct import load_frames, prepare, reconstruct
 
         run, calibration = readme_runs(folder)
+        # Untimed: the first reconstruction in a process pays for imports and first calls; its
+        # kernel and eigenpairs go to a cache of their own, so every timed run starts cold.
+        os.environ["ZCAM_CACHE_DIR"] = str(folder / "warm-up-cache")
+        reconstruct(run, calibration, scene_margin=0, iterations=1, progress=False).write(
+            folder / "warm-up"
+        )
+        os.environ["ZCAM_CACHE_DIR"] = str(folder / "cache")
         figures: dict[str, object] = {
             "cores": os.cpu_count(),
             "load_1min_before": os.getloadavg()[0],
