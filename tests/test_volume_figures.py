@@ -93,7 +93,7 @@ def test_projections_show_the_region_with_signal_and_state_the_whole_extent(volu
     assert -25.0 < left < -1.0 and 2.0 < right < 25.0 and right - left < 12.0
     assert -20.0 < bottom < -1.0 and 1.5 < top < 20.0
     texts = " ".join(t.get_text() for t in _texts(figure))
-    assert "whole volume: x -25.1 to 25.1, y -20.1 to 20.1" in texts
+    assert "whole volume: x -25.1…25.1, y -20.1…20.1" in texts
     assert COLOURBAR_LABEL in texts and TRUTH_LABEL in texts
     # The bright ball is drawn bright where it is, and a circle marks it (the cyan ring).
     assert _pixel(xy, image, *BRIGHT_MM[:2]).mean() > 0.6
@@ -116,7 +116,7 @@ def test_the_gallery_shows_the_dim_ball_on_its_own_slabs_scale(volume):
     # Drawn at the top of the colourmap (magma's light end), not black as on one scale.
     assert _pixel(slab, image, *DIM_MM[:2]).mean() > 0.6
     texts = " ".join(t.get_text() for t in _texts(figure))
-    assert "own scale" in texts and TRUTH_LABEL in texts
+    assert "its own peak" in texts and TRUTH_LABEL in texts
     _nothing_clipped(figure, renderer)
 
 

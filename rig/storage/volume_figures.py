@@ -125,7 +125,7 @@ def _crop(volume: np.ndarray, axes_mm: AxesMm, region: Region) -> tuple[np.ndarr
 
 def _range_text(values: np.ndarray) -> str:
     low, high = _edges(values)
-    return f"{low:.1f} to {high:.1f}"
+    return f"{low:.1f}…{high:.1f}"
 
 
 def _region_note(full_mm: AxesMm, shown_mm: AxesMm) -> str:
@@ -136,9 +136,15 @@ def _region_note(full_mm: AxesMm, shown_mm: AxesMm) -> str:
     if all(a.size == b.size for a, b in zip(full_mm, shown_mm, strict=True)):
         return f"the whole volume: {full}"
     return (
-        f"shown: x {_range_text(shown_mm[2])}, y {_range_text(shown_mm[1])} mm, where the "
-        f"signal is (≥ {SIGNAL_FRACTION:.0%} of the peak); the whole volume: {full}"
+        f"shown: x {_range_text(shown_mm[2])}, y {_range_text(shown_mm[1])} mm, the signal "
+        f"(≥ {SIGNAL_FRACTION:.0%} of the peak), of the whole volume: {full}"
     )
+
+
+def _percent(fraction: float) -> str:
+    """A fraction as a percentage: whole numbers from 10 %, two significant digits below."""
+    value = 100 * fraction
+    return f"{value:.0f} %" if value >= 10 else f"{value:.2g} %"
 
 
 def _note(figure: Any, text: str) -> None:
@@ -270,12 +276,13 @@ def _pitch(values: np.ndarray) -> float:
 
 def _shown(
     volume: np.ndarray, axes_mm: AxesMm, truth_mm: np.ndarray | None
-) -> tuple[np.ndarray, AxesMm, Region, str]:
-    """The part of the volume a figure shows (`signal_region`), its axes, its region, and the
-    note that says so."""
-    region = signal_region(volume.max(axis=0), axes_mm, truth_mm)
+) -> tuple[np.ndarray, np.ndarray, AxesMm, Region, str]:
+    """The part of the volume a figure shows (`signal_region`), its x–y projection, its axes,
+    its region, and the note that says so."""
+    projection_xy = volume.max(axis=0)
+    region = signal_region(projection_xy, axes_mm, truth_mm)
     shown, shown_mm = _crop(volume, axes_mm, region)
-    return shown, shown_mm, region, _region_note(axes_mm, shown_mm)
+    return shown, projection_xy[region], shown_mm, region, _region_note(axes_mm, shown_mm)
 
 
 def projections_figure(
@@ -291,14 +298,15 @@ def projections_figure(
     from matplotlib.figure import Figure
 
     scale = _scale(volume, vmax)
-    shown, shown_mm, _, note = _shown(volume, axes_mm, truth_mm)
+    shown, projection_xy, shown_mm, _, note = _shown(volume, axes_mm, truth_mm)
     figure = Figure(figsize=(15, 4.8))
     grid = _grid(figure, 1, 3, wspace=0.25, hspace=0.0)
     legend = None
     for k, view in enumerate(_VIEWS):
         axis = figure.add_subplot(grid[0, k])
         collapsed = _VIEWS[view][0]
-        image, marks = _panel(axis, shown.max(axis=collapsed), shown_mm, view, scale, truth_mm)
+        projection = projection_xy if view == "xy" else shown.max(axis=collapsed)
+        image, marks = _panel(axis, projection, shown_mm, view, scale, truth_mm)
         legend = legend or marks
         axis.set_title(f"maximum over {_NAMES[collapsed]}")
     _colourbar(figure, image, 0.9)
@@ -339,7 +347,7 @@ def slices_figure(
 
     scale = _scale(volume, vmax)
     peak, slabs = slice_positions(volume, depths)
-    shown, shown_mm, region, note = _shown(volume, axes_mm, truth_mm)
+    shown, _, shown_mm, region, note = _shown(volume, axes_mm, truth_mm)
     # The brightest voxel is in the region (its column of the x–y projection is the peak).
     local = (peak[0], peak[1] - region[0].start, peak[2] - region[1].start)
     rows = 1 + -(-len(slabs) // GALLERY_COLUMNS)
@@ -368,16 +376,23 @@ def slices_figure(
             axis, image, shown_mm, "xy", slab_peak if slab_peak > 0 else scale, inside
         )
         legend = legend or marks
+        # The gallery's panels share their axes: the labels and tick labels go on its left
+        # column and on the last panel of each column.
+        if n % GALLERY_COLUMNS:
+            axis.set_ylabel("")
+            axis.tick_params(labelleft=False)
+        if n + GALLERY_COLUMNS < len(slabs):
+            axis.set_xlabel("")
+            axis.tick_params(labelbottom=False)
         depths_text = (
             f"z {near_mm:.2f}–{far_mm:.2f} mm" if len(slab) > 1 else f"z = {near_mm:.2f} mm"
         )
-        axis.set_title(f"{depths_text}, peak {100 * slab_peak / scale:.3g} %", fontsize=9)
+        axis.set_title(f"{depths_text}, peak {_percent(slab_peak / scale)}", fontsize=9)
     _colourbar(figure, shown_image, 1.0, beside=top_row)
     _title(figure, title)
     _note(
         figure,
-        f"{note}\nTop: slices on the colourbar's scale. Below: each depth slab's maximum on its "
-        "own scale, 0 to its peak (in % of the colourbar's top)",
+        f"{note}\nbelow: each depth slab's maximum, 0 to its own peak (% of the colourbar's top)",
     )
     _truth_legend(figure, legend)
     return figure
@@ -451,7 +466,7 @@ def comparison_figure(rows: Sequence[ComparisonRow]) -> Any:
         cropped = (images[0][ys, xs], images[1][:, xs], images[2][:, ys])
         shown_mm = (axes_mm[0], axes_mm[1][ys], axes_mm[2][xs])
         notes.add(_region_note(axes_mm, shown_mm))
-        share = f"peak {100 * peak / scale:.3g} %"
+        share = f"peak {_percent(peak / scale)}"
         if peak < DIM_ROW_FRACTION * scale:
             share += ", black at this scale"
         for k, (view, image) in enumerate(zip(_VIEWS, cropped, strict=True)):
