@@ -28,9 +28,10 @@ mask's open cells, half-width R, over p̃ ∈ x̃ ± S with S = R·(1/D + 1/z), 
   S_max = R·(1/D_min + 1/z_min) (`full_scene_margin`). Its outer points are seen through a
   sliver of their shadow on the nearest frames only, and it costs: at the README's example
   (mseq-2-8 at 0.03 mm, 114×171 pixels, gaps and depths 5–10 mm) the full field is 200 voxels
-  a side (a 508×569 scene against 108×169, FFT size 125×625×750 against 125×216×360, about
-  5× the time per iteration), "auto" 45 and 15 (198×199, FFT size 125×320×375; the times are
-  in benchmarks/scene_margin.py).
+  a side (a 508×569 scene against 108×169, FFT size 125×625×750 against 125×216×360: about
+  6.5× the time per iteration of 0, 5.7× the whole reconstruction), "auto" 45 and 15 (198×199,
+  FFT size 125×320×375: about 1.35× per iteration, 1.3× in all; benchmarks/scene_margin.py on
+  a loaded 2-core machine, DESIGN.md §3).
 
 The solver's λ is relative (`recon.solvers`).
 

@@ -107,4 +107,4 @@ def test_the_help_offers_the_full_field_with_its_cost(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "--scene-margin auto|full|N" in text
     assert "full: every point whose shadow falls on the sensor at some gap" in text
-    assert "508×569, about 5×" in text
+    assert "508×569, about 6×" in text

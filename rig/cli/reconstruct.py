@@ -51,7 +51,7 @@ SCENE_MARGIN_HELP = (
     "a side; full: every point whose shadow falls on the sensor at some gap, ⌈R·(1/D_min + "
     "1/z_min)/δ⌉ a side; or N voxels (0: the measurement's own extent). Cost at the paper's "
     "size (mseq-2-8 at 0.03 mm, 114×171 px, 5–10 mm): auto 45 and 15 a side, a 198×199 scene, "
-    "about 1.3× the time per iteration of 0; full 200 a side, 508×569, about 5×"
+    "about 1.35× the time per iteration of 0; full 200 a side, 508×569, about 6×"
 )
 
 

@@ -16,7 +16,7 @@ In order, each step through the same Python API as its own command:
 The demo knows its scene, so it reconstructs on a scene that holds every ball with
 `TRUTH_PAD_VOXELS` to spare (`--scene-margin N` with N from `truth_scene`: 8 a side on the
 bundled rig) instead of the command's default `auto`, the field the measurement constrains well
-(45 and 15 a side here, about 1.3× the time per iteration, for a scene that has nothing out
+(45 and 15 a side here, about 1.35× the time per iteration, for a scene that has nothing out
 there). Its summary says which scene it used, and what `auto` would have been (its larger
 margin of the two axes).
 

@@ -517,8 +517,8 @@ def reconstruct(
         Voxels the scene extends beyond the measurement on each side laterally, or a field:
         ``"auto"``, the field the measurement constrains well (every point whose shadow covers
         the measurement's centre at every gap; at the paper's size 45 and 15 voxels a side,
-        about 1.3× the time per iteration of 0), or ``"full"``, every point whose shadow
-        falls on the sensor at some gap (200 a side there, 15× the scene voxels and about 5×
+        about 1.35× the time per iteration of 0), or ``"full"``, every point whose shadow
+        falls on the sensor at some gap (200 a side there, 15× the scene voxels and about 6×
         the time per iteration). Default: ``recon.scene_margin`` (``"auto"``).
     progress
         Show the solver's progress bar on stderr.
