@@ -8,17 +8,16 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import ome_zarr_models
 import pytest
 import zarr
+from ome_zarr_models.v05.image import Image
 
 from zcam.config.profile import validate_profile
 from zcam.recon.grids import Axis, SceneGrid
 from zcam.rig.plan import checked_plan
 from zcam.rig.storage.runs import RunWriter, open_run
 from zcam.rig.storage.volumes import Reconstruction, open_volume
-
-ome_zarr_models = pytest.importorskip("ome_zarr_models")
-from ome_zarr_models.v05.image import Image  # noqa: E402
 
 SCHEMA_1_RUN = Path(__file__).parent / "data" / "run-schema1"
 SHAPE = (6, 9)
