@@ -188,7 +188,7 @@ def test_open_volume_names_a_folder_that_is_not_one(tmp_path):
         ({"depth_range_mm": 5}, "depth_range_mm: expected (near, far) depths in mm"),
         ({"binning": 2.0}, "binning: expected an integer, got 2.0"),
         ({"roi_px": (0, 0, 8)}, "roi_px: expected (x, y, width, height) in whole pixels"),
-        ({"scene_margin": "wide"}, "scene_margin: expected 'auto' or a whole number"),
+        ({"scene_margin": "wide"}, "scene_margin: expected 'auto', 'full' or a whole number"),
         ({"planes": 3}, "planes: expected 'all', 'farthest' or a list of frame indices, got 3"),
         ({"progress": "yes"}, "progress: expected True or False, got 'yes'"),
         ({"allow_damaged": 1}, "allow_damaged: expected True or False, got 1"),
@@ -316,7 +316,7 @@ def test_messages_to_a_python_caller_name_parameters_not_flags(tmp_path):
     with pytest.raises(zcam.InputError) as taken:
         zcam.acquire("sim", run_dir)
     assert "choose a new out or add resume=True" in str(taken.value)
-    (run_dir / "frames.zarr" / "c" / "2" / "0" / "0").unlink()
+    (run_dir / "frames.zarr" / "0" / "c" / "2" / "0" / "0").unlink()
     with pytest.raises(zcam.InputError) as damaged:
         zcam.reconstruct(run_dir, calibration, iterations=1, progress=False)
     assert "frame 2 (missing chunk" in str(damaged.value)

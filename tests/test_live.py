@@ -471,7 +471,7 @@ def test_a_followed_run_is_shown_from_its_creation_to_its_end_each_frame_verifie
     stops once the lock is let go; a frame whose chunk does not match is listed, not shown."""
     from zcam.rig.live.follow import RunFollower
     from zcam.rig.plan import checked_plan
-    from zcam.rig.storage.runs import RunWriter, chunk_path
+    from zcam.rig.storage.runs import RunWriter
 
     profile = load_profile("sim-point")
     plan = checked_plan(profile)
@@ -497,7 +497,7 @@ def test_a_followed_run_is_shown_from_its_creation_to_its_end_each_frame_verifie
     assert all(np.array_equal(f.pixels, frame) for f, frame in zip(shown, frames, strict=True))
     assert follower.progress()["status"] == "interrupted"
     assert follower.progress()["n_done"] == 3 and follower.progress()["problems"] == []
-    chunk = chunk_path(run / "frames.zarr", plan.frames[1].index)
+    chunk = run / "frames.zarr" / "0" / "c" / str(plan.frames[1].index) / "0" / "0"
     chunk.write_bytes(bytes(len(chunk.read_bytes())))
     again: list[LiveFrame] = []
     second = RunFollower(run, again.append, lambda: None)

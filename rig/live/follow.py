@@ -33,7 +33,13 @@ import numpy as np
 from zcam.config.errors import InputError
 from zcam.rig.live.feed import FrameSink, LiveFrame, RunFrame
 from zcam.rig.storage.folder import Folder, lock_held
-from zcam.rig.storage.runs import JOURNAL_NAME, chunk_parts, parse_journal, read_record
+from zcam.rig.storage.runs import (
+    JOURNAL_NAME,
+    array_parts,
+    chunk_parts,
+    parse_journal,
+    read_record,
+)
 
 log = logging.getLogger(__name__)
 
@@ -169,7 +175,7 @@ class RunFollower:
             shape = tuple(layout["shape"][1:])
             dtype = np.dtype(layout["dtype"]).newbyteorder("<")
             try:
-                data = folder.read(chunk_parts(kind, index, len(shape)))
+                data = folder.read(chunk_parts(array_parts(record, kind), index, len(shape)))
             except FileNotFoundError:
                 data = b""
             if len(data) != int(np.prod(shape)) * dtype.itemsize:

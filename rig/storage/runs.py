@@ -821,6 +821,21 @@ def _storage_error(path: Path, action: str, exc: OSError) -> StorageError:
     return StorageError(str(path), action, detail=exc.strerror or str(exc))
 
 
+def _started_with(recorded: dict[str, Any], profile: Profile) -> bool:
+    """Whether a run recorded with the profile `recorded` was started with `profile`.
+
+    The record is read with today's profile model, so a run recorded before a setting existed
+    resumes with that setting at its default; anything the record states must be the same.
+    """
+    given = profile.model_dump(mode="json")
+    if recorded == given:
+        return True
+    try:
+        return validate_profile(recorded).model_dump(mode="json") == given
+    except InputError:
+        return False
+
+
 class RunWriter:
     """Writes one run folder: frames, journal lines and the record. Holds the folder's lock."""
 
@@ -888,7 +903,7 @@ class RunWriter:
         run_dir = Path(path)
         record = read_record(run_dir)
         refuse_links(run_dir)
-        if record["profile"] != profile.model_dump(mode="json"):
+        if not _started_with(record["profile"], profile):
             raise InputError(
                 f"{run_dir}: {option('resume')} needs the profile the run was started with; the given "
                 f"profile differs (see `zcam inspect {run_dir}`)"
