@@ -30,6 +30,15 @@ stop is cancelled: the request in flight and any later move or homing of that se
 move against its own profile before anything is sent (the service's driver checks them again),
 and refuses a service whose stage settings differ from its profile. A service that dies
 mid-request gives `ServiceLost`, one line that says what to do.
+
+The socket trusts nobody but its own user (DESIGN.md §6, the threat model): it lives in the
+private runtime folder (rig.devices.ownership) with mode 0600, the owner refuses a connection
+whose peer (SO_PEERCRED) is another user, and the client refuses an owner that is another
+user's. Every request is validated before it runs: a line is at most `REQUEST_MAX_BYTES`, the
+op one of the known ones with exactly its arguments, a move's target a finite reading and its
+settle time the profile's `Seconds` (`config.base`, as `plan.settle_s`). A settle is the
+owner's own interruptible wait (the driver settles for 0 s): a stop ends it at once, and it
+holds only the motion lock, so that `status` is answered meanwhile.
 """
 
 from __future__ import annotations
@@ -39,10 +48,14 @@ import json
 import logging
 import os
 import socket
+import struct
 import threading
 from collections.abc import Callable
 from typing import Any
 
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from zcam.config.base import Finite, Seconds, Text
 from zcam.config.errors import InputError
 from zcam.config.stage import StageSettings
 from zcam.rig import errors
@@ -60,20 +73,102 @@ STOP_WAIT_S = 120.0
 STOP_REPLY_WAIT_S = 5.0
 """The longest an owner that is closing waits to send the reply of a stop it has done."""
 _ACCEPT_POLL_S = 0.2
+REQUEST_MAX_BYTES = 1 << 16
+"""The longest request line the owner reads (a request is a few hundred bytes); a longer one
+is refused and its connection closed."""
+REPLY_MAX_BYTES = 1 << 22
+"""The longest reply line a client reads (a `hello` carries the stage settings)."""
+_REFUSAL_DRAIN_S = 1.0
+_UCRED = struct.Struct("3i")
+"""struct ucred of SO_PEERCRED: pid, uid, gid."""
+
+
+class _Request(BaseModel):
+    """A request line: `op`, its `args` and who sent it (`from`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    op: Text
+    args: list[Any] = []
+    from_: Text = Field("", alias="from")
+
+
+class _Move(BaseModel):
+    """The arguments of `move_to`, validated with the profile's own types."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    target_mm: Finite
+    settle_s: Seconds
+
+
+def peer_uid(conn: socket.socket) -> int | None:
+    """The user id of the process at the other end of an AF_UNIX connection (None where the
+    platform cannot say: no SO_PEERCRED)."""
+    option = getattr(socket, "SO_PEERCRED", None)
+    if option is None:
+        return None
+    _, uid, _ = _UCRED.unpack(conn.getsockopt(socket.SOL_SOCKET, option, _UCRED.size))
+    return int(uid)
+
+
+def _other_user(conn: socket.socket) -> int | None:
+    """The peer's uid when it is not this process's user, else None."""
+    uid = peer_uid(conn)
+    return uid if uid is not None and uid != os.geteuid() else None
 
 
 def _send(conn: socket.socket, message: dict[str, Any]) -> None:
     conn.sendall(json.dumps(message).encode() + b"\n")
 
 
-def _receive(stream: Any) -> dict[str, Any] | None:
-    line = stream.readline()
+class _LineTooLong(ValueError):
+    """A request line longer than `REQUEST_MAX_BYTES`."""
+
+
+def _receive(stream: Any, limit: int) -> dict[str, Any] | None:
+    """The next JSON object of `stream`, None at its end; `_LineTooLong` for a line longer than
+    `limit` bytes (the rest of it is left unread), ValueError for one that is not a JSON
+    object."""
+    line = stream.readline(limit + 1)
     if not line:
         return None
+    if len(line) > limit:
+        raise _LineTooLong(f"a line longer than {limit} bytes")
     message: Any = json.loads(line)
     if not isinstance(message, dict):
         raise ValueError("expected a JSON object")
     return message
+
+
+def _skip_line(stream: Any) -> bool:
+    """Read past the end of the current line, `REQUEST_MAX_BYTES` at a time; False at the end
+    of the stream."""
+    while chunk := stream.readline(REQUEST_MAX_BYTES):
+        if chunk.endswith(b"\n"):
+            return True
+    return False
+
+
+def _request(message: dict[str, Any]) -> tuple[str, tuple[Any, ...], str]:
+    """(op, validated args, requester) of a request, or InputError naming what is wrong."""
+    try:
+        request = _Request.model_validate(message)
+        op = request.op
+        if op == "move_to":
+            if len(request.args) != 2:
+                raise InputError("move_to: expected 2 arguments (target_mm, settle_s)")
+            move = _Move(target_mm=request.args[0], settle_s=request.args[1])
+            return op, (move.target_mm, move.settle_s), request.from_
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        where = ".".join(str(part) for part in error["loc"])
+        raise InputError(f"request: {where}: {error['msg']}") from None
+    if op not in ("hello", "stop", *SERVICE_OPS):
+        raise InputError(f"request: op: unknown {op[:40]!r}")
+    if request.args:
+        raise InputError(f"{op}: takes no arguments")
+    return op, (), request.from_
 
 
 def _error_reply(exc: BaseException) -> dict[str, Any]:
@@ -130,7 +225,9 @@ class OwnedStage:
         self.released = threading.Event()
         self._generation = 0
         self._gate = threading.Lock()
-        self._busy = threading.Lock()
+        self._busy = threading.Lock()  # the port: one request's traffic at a time
+        self._motion = threading.Lock()  # a move and its settle, one at a time
+        self._stop_signal = threading.Condition()
         self._stop_done = threading.Event()
         self._stop_done.set()
         self._stop_replied = threading.Event()  # a stop's reply is sent before the owner exits
@@ -183,7 +280,7 @@ class OwnedStage:
     def close(self) -> None:
         """Stop serving (stopping the stage first if a request is moving it), close the
         driver and give the port back. Safe to call twice."""
-        if self._listener is not None and self._busy.locked():
+        if self._listener is not None and (self._busy.locked() or self._motion.locked()):
             with contextlib.suppress(StageError):
                 self.remote_stop("the service, shutting down")
         self._stop_replied.wait(STOP_REPLY_WAIT_S)
@@ -205,9 +302,10 @@ class OwnedStage:
         self._guarded(self._local, "home", self.driver.home)
 
     def move_to(self, position_mm: float, settle_s: float = 0.0) -> float:
-        return float(
-            self._guarded(self._local, "move", lambda: self.driver.move_to(position_mm, settle_s))
-        )
+        with self._motion:
+            reached = self._guarded(self._local, "move", lambda: self.driver.move_to(position_mm))
+            self._settle(self._local, settle_s)
+        return float(reached)
 
     def unlock(self) -> None:
         self._guarded(self._local, "unlock", self._driver_op("unlock"))
@@ -250,6 +348,15 @@ class OwnedStage:
             self._stop_done.wait(STOP_WAIT_S)
             raise self._stopped(command) from exc
 
+    def _settle(self, session: _Session, settle_s: float) -> None:
+        """Wait `settle_s` after a move; a stop from another command ends the wait at once
+        (StageStopped), and Ctrl-C interrupts it."""
+        with self._stop_signal:
+            self._stop_signal.wait_for(
+                lambda: session.generation != self._generation, timeout=settle_s
+            )
+        self._check_session(session, "move")
+
     def _check_session(self, session: _Session, command: str) -> None:
         if session.generation != self._generation:
             raise self._stopped(command)
@@ -268,6 +375,8 @@ class OwnedStage:
                 session.generation = self._generation
             self._stopped_by = requester or "another command"
             self._stopped_at_mm = None
+        with self._stop_signal:
+            self._stop_signal.notify_all()
         try:
             self.driver.stop()
             try:
@@ -287,6 +396,7 @@ class OwnedStage:
             os.unlink(path)  # left by a killed owner: the port's lock is ours now
         listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         listener.bind(str(path))
+        os.chmod(path, 0o600)
         listener.listen(8)
         listener.settimeout(_ACCEPT_POLL_S)
         self._listener = listener
@@ -301,9 +411,27 @@ class OwnedStage:
             except OSError:
                 return
             conn.settimeout(None)
+            if (uid := _other_user(conn)) is not None:
+                threading.Thread(target=self._refuse_user, args=(conn, uid), daemon=True).start()
+                continue
             self._connections.add(conn)
             thread = threading.Thread(target=self._handle, args=(conn,), daemon=True)
             thread.start()
+
+    def _refuse_user(self, conn: socket.socket, uid: int) -> None:
+        """Answer another user's connection with a refusal, and close it."""
+        detail = (
+            f"refused a connection from uid {uid}: the owner of {self.driver.port} takes "
+            f"requests only from its own user (uid {os.geteuid()})"
+        )
+        log.warning("%s", detail)
+        with contextlib.suppress(OSError), conn:
+            _send(conn, {"ok": False, "error": {"type": "PermissionError", "detail": detail}})
+            conn.shutdown(socket.SHUT_WR)
+            conn.settimeout(_REFUSAL_DRAIN_S)
+            conn.recv(
+                REQUEST_MAX_BYTES
+            )  # what it sent meanwhile, unread (a reset would hide the reply)
 
     def _handle(self, conn: socket.socket) -> None:
         session = _Session(self._generation)
@@ -311,32 +439,37 @@ class OwnedStage:
             with conn, conn.makefile("rb") as stream:
                 while True:
                     try:
-                        request = _receive(stream)
-                    except (ValueError, UnicodeDecodeError) as exc:
-                        _send(conn, {"ok": False, "error": _error_reply(InputError(str(exc)))})
-                        return
-                    if request is None:
-                        return
-                    stopping = request.get("op") == "stop"
+                        message = _receive(stream, REQUEST_MAX_BYTES)
+                        if message is None:
+                            return
+                        op, args, requester = _request(message)
+                    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+                        error = (
+                            exc if isinstance(exc, InputError) else InputError(f"request: {exc}")
+                        )
+                        _send(conn, {"ok": False, "error": _error_reply(error)})
+                        if isinstance(exc, _LineTooLong) and not _skip_line(stream):
+                            return
+                        continue
+                    stopping = op == "stop"
                     if stopping:
                         self._stop_replied.clear()
                     try:
-                        reply = self._reply(session, request)
+                        reply = self._reply(session, op, args, requester)
                         _send(conn, reply)
                     finally:
                         if stopping:
                             self._stop_replied.set()
-                    if request.get("op") == "release" and reply["ok"]:
+                    if op == "release" and reply["ok"]:
                         self.released.set()  # after the reply: the service then exits
         except OSError:
             return
         finally:
             self._connections.discard(conn)
 
-    def _reply(self, session: _Session, request: dict[str, Any]) -> dict[str, Any]:
-        op = str(request.get("op", ""))
-        args = request.get("args", [])
-        requester = str(request.get("from", ""))
+    def _reply(
+        self, session: _Session, op: str, args: tuple[Any, ...], requester: str
+    ) -> dict[str, Any]:
         try:
             if op == "hello":
                 result: Any = self._hello()
@@ -348,19 +481,27 @@ class OwnedStage:
                 raise PortBusy(self.driver.port, owner.describe() if owner else "this process")
             else:
                 self.on_request(" ".join([op, *map(str, args), f"(from {requester})"]))
-                with self._busy:
-                    result = self._service_op(session, op, list(args))
+                result = self._service_op(session, op, args)
         except Exception as exc:
             return {"ok": False, "error": _error_reply(exc), "state": self._state()}
         return {"ok": True, "result": result, "state": self._state()}
 
-    def _service_op(self, session: _Session, op: str, args: list[Any]) -> Any:
+    def _service_op(self, session: _Session, op: str, args: tuple[Any, ...]) -> Any:
         if op == "move_to":
-            target_mm, settle_s = float(args[0]), float(args[1])
+            target_mm, settle_s = args
             check_soft_limits(self.name, "move", target_mm, self.soft_limits_mm)
-            return self._guarded(session, "move", lambda: self.driver.move_to(target_mm, settle_s))
+            with self._motion:
+                with self._busy:
+                    reached = self._guarded(session, "move", lambda: self.driver.move_to(target_mm))
+                self._settle(session, settle_s)
+            return float(reached)
         if op in MOTION_OPS:
-            return self._guarded(session, op, self._driver_op(op))
+            with self._motion, self._busy:
+                return self._guarded(session, op, self._driver_op(op))
+        with self._busy:
+            return self._port_op(op)
+
+    def _port_op(self, op: str) -> Any:
         if op == "position":
             return float(self.driver.position())
         if op == "status":
@@ -409,7 +550,7 @@ class _Client:
         try:
             requester = f'"{command_line()}" (pid {os.getpid()})'
             _send(self._sock, {"op": op, "args": list(args), "from": requester})
-            reply = _receive(self._stream)
+            reply = _receive(self._stream, REPLY_MAX_BYTES)
         except (OSError, ValueError) as exc:
             self.close()
             raise self._lost(op) from exc
@@ -433,6 +574,15 @@ class _Client:
                 detail=f"held by {self.owner.describe()}, but its control socket "
                 f"{self.owner.socket} does not answer ({exc.strerror})",
             ) from None
+        if (uid := _other_user(sock)) is not None:
+            sock.close()
+            raise StageError(
+                self.port,
+                "connect",
+                detail=f"the control socket {self.owner.socket} is served by uid {uid}, not by "
+                f"you (uid {os.geteuid()}); refused: another user's process must not take "
+                "your stage's commands",
+            )
         self._sock, self._stream = sock, sock.makefile("rb")
 
     def _lost(self, op: str) -> ServiceLost:
