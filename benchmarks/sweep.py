@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
                 calibration,
                 folder / "dask",
                 settings=settings,
-                scheduler=cluster.scheduler_address,
+                scheduler=cluster,
                 **options,
             )
             figures["dask_s"] = time.perf_counter() - start

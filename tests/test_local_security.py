@@ -36,6 +36,7 @@ from zcam.rig.devices.grbl import GrblStageDriver
 from zcam.rig.devices.ownership import Holder
 from zcam.rig.devices.service import OwnedStage, ServiceStage
 from zcam.rig.errors import StageError
+from zcam.rig.workflows import sweep
 from zcam.sim.grbl import GrblEmulator
 
 SECOND_USER = "zcam-second"
@@ -447,3 +448,90 @@ def test_a_stop_ends_a_settle_and_status_is_answered_meanwhile(
     finally:
         other.close()
         mover.close()
+
+
+# --- 2. the sweep's dask cluster -------------------------------------------------------------
+
+
+@pytest.fixture
+def sweep_cluster() -> Iterator[Any]:
+    distributed = pytest.importorskip("distributed")
+    with sweep.local_cluster(distributed, 1) as cluster, distributed.Client(cluster) as client:
+        client.wait_for_workers(1)
+        yield cluster
+
+
+def _listening(pid: int) -> list[tuple[str, int]]:
+    """The TCP addresses that `pid` and its children listen on."""
+    psutil = pytest.importorskip("psutil")
+    process = psutil.Process(pid)
+    found = []
+    for each in (process, *process.children(recursive=True)):
+        for conn in each.net_connections(kind="inet"):
+            if conn.status == psutil.CONN_LISTEN:
+                found.append((conn.laddr.ip, conn.laddr.port))
+    return found
+
+
+def test_the_sweeps_cluster_listens_on_loopback_only_with_no_dashboard(sweep_cluster: Any) -> None:
+    listening = _listening(os.getpid())
+    assert listening, "the cluster listens nowhere?"
+    assert all(ip == "127.0.0.1" for ip, _ in listening), listening
+    assert sweep_cluster.scheduler_address.startswith("tls://127.0.0.1:")
+
+
+def test_another_user_cannot_run_code_on_the_sweeps_cluster(
+    second_user: pwd.struct_passwd, sweep_cluster: Any, shared_tmp: Path
+) -> None:
+    """User B, with distributed's own client, tries the scheduler (Client.run) and every port
+    the cluster's processes listen on (a worker's or nanny's `run` handler), over TCP and over
+    TLS without the sweep's certificate: none of it runs, so the marker file B's function would
+    write never appears."""
+    marker = shared_tmp / "ran-as-sweep-user"
+    ports = [port for _, port in _listening(os.getpid())]
+    attack = as_user(
+        second_user,
+        """
+        import asyncio, sys
+        import distributed
+        from distributed.core import rpc
+        from distributed.protocol.pickle import dumps
+
+        marker, scheduler, ports = sys.argv[1], sys.argv[2], sys.argv[3:]
+
+        def payload():
+            import os
+            with open(marker, "w") as handle:
+                handle.write(str(os.getuid()))
+
+        async def call(address):
+            async with rpc(address, timeout=5) as remote:
+                return await remote.run(function=dumps(payload))
+
+        for scheme in ("tcp", "tls"):
+            address = scheme + "://" + scheduler.split("://", 1)[1]
+            try:
+                with distributed.Client(address, timeout="5s") as client:
+                    client.run(payload)
+                print("ran", address, flush=True)
+            except Exception as error:
+                print("refused", address, type(error).__name__, flush=True)
+            for port in ports:
+                address = f"{scheme}://127.0.0.1:{port}"
+                try:
+                    asyncio.run(asyncio.wait_for(call(address), 10))
+                    print("ran", address, flush=True)
+                except Exception as error:
+                    print("refused", address, type(error).__name__, flush=True)
+        """,
+        str(marker),
+        sweep_cluster.scheduler_address,
+        *map(str, ports),
+        needs="distributed",
+    )
+    out, err = attack.communicate(timeout=10 * HANG_S)
+    assert attack.returncode == 0, err
+    tried = out.splitlines()
+    assert len(tried) == 2 * (1 + len(ports)), out
+    assert not [line for line in tried if line.startswith("ran")], out
+    assert not marker.exists()

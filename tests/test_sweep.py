@@ -280,7 +280,7 @@ def test_dask_sweep_equals_the_sequential_one(runs, sequential, cluster, tmp_pat
         runs / "cal.json",
         tmp_path / "sweep",
         settings=settings(),
-        scheduler=local.scheduler_address,
+        scheduler=local,
         progress=False,
         **OPTIONS,
     )
@@ -311,7 +311,7 @@ def test_killing_a_worker_mid_sweep_still_completes_it(runs, sequential, cluster
         runs / "cal.json",
         tmp_path / "sweep",
         settings=settings(),
-        scheduler=local.scheduler_address,
+        scheduler=local,
         progress=False,
         callback=kill_a_busy_worker,
         **OPTIONS,

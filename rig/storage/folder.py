@@ -8,6 +8,12 @@ would take someone else's file for a frame. The run folder itself may be a link.
 walks a whole folder before it is read or resumed and refuses any member that is a link or not
 a plain file or folder (a FIFO named journal.jsonl would block a reader forever).
 
+Nothing is written through a hard link either: a member linked from elsewhere (`cp -al RUN
+SNAPSHOT` links every file of both) is never changed in place. `write` replaces an existing
+member (a new file, fsync'd, renamed over it), and a member that `append`, `truncate` or `lock`
+would change in place is first replaced by a copy of itself when its link count is above 1, so
+resuming a snapshot leaves the run it was linked from as it was.
+
 Writes are complete or they fail: `write_all` loops over short writes and raises `ShortWrite`
 (an OSError that says how many bytes went out) when the disk takes no more. An appended line
 that fails part-way is cut off again, so a journal never keeps half a line it reported as
@@ -199,25 +205,61 @@ class Folder:
             os.close(folder)
 
     def write(self, parts: Sequence[str], data: bytes | memoryview) -> None:
-        """Create or replace the member with `data`, fsync'd with any folder it created."""
+        """Create the member with `data`, or replace an existing one (never writing into it:
+        it may be linked from elsewhere), fsync'd with any folder it created."""
         try:
             fd, folder = self._open(parts, os.O_WRONLY | os.O_CREAT | os.O_EXCL, make=True)
-            created = True
         except FileExistsError:
-            fd, folder = self._open(parts, os.O_WRONLY | os.O_TRUNC)
-            created = False
+            self._replace(parts, data)
+            return
         try:
             write_all(fd, data)
             os.fsync(fd)
-            if created:
-                os.fsync(folder)
+            os.fsync(folder)
         finally:
             os.close(fd)
             os.close(folder)
 
+    def _replace(self, parts: Sequence[str], data: bytes | memoryview) -> None:
+        """Replace the member with a new file holding `data` (fsync'd, renamed over it)."""
+        folder = self._folder(parts[:-1], make=False)
+        tmp = f".{parts[-1]}.{os.getpid()}-{time.monotonic_ns()}.tmp"
+        try:
+            fd = os.open(
+                tmp,
+                os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC,
+                0o644,
+                dir_fd=folder,
+            )
+            try:
+                try:
+                    write_all(fd, data)
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+                os.replace(tmp, parts[-1], src_dir_fd=folder, dst_dir_fd=folder)
+            except BaseException:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp, dir_fd=folder)
+                raise
+            os.fsync(folder)
+        finally:
+            os.close(folder)
+
+    def _unlinked(self, parts: Sequence[str], fd: int, folder: int, flags: int) -> tuple[int, int]:
+        """(fd, folder) of the member opened with `flags`, made its own file first when it is
+        linked from elsewhere (a link count above 1): replaced by a copy of itself."""
+        if os.fstat(fd).st_nlink <= 1:
+            return fd, folder
+        os.close(fd)
+        os.close(folder)
+        self._replace(parts, self.read(parts))
+        return self._open(parts, flags)
+
     def append(self, name: str, line: bytes) -> None:
         """Append `line` whole and fsync it; on failure cut the file back to where it was."""
-        fd, folder = self._open((name,), os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+        flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT
+        fd, folder = self._unlinked((name,), *self._open((name,), flags), flags)
         try:
             start = os.fstat(fd).st_size
             try:
@@ -236,7 +278,7 @@ class Folder:
 
     def truncate(self, name: str, size: int) -> None:
         """Cut the member back to `size` bytes, fsync'd."""
-        fd, folder = self._open((name,), os.O_WRONLY)
+        fd, folder = self._unlinked((name,), *self._open((name,), os.O_WRONLY), os.O_WRONLY)
         try:
             os.ftruncate(fd, size)
             os.fsync(fd)
@@ -277,7 +319,8 @@ class Folder:
 
     def lock(self) -> None:
         """Take the folder's exclusive lock (held until `close`); refuse a folder in use."""
-        fd, folder = self._open((LOCK_NAME,), os.O_RDWR | os.O_CREAT)
+        flags = os.O_RDWR | os.O_CREAT
+        fd, folder = self._unlinked((LOCK_NAME,), *self._open((LOCK_NAME,), flags), flags)
         os.close(folder)
         for attempt in range(_LOCK_TRIES):
             try:

@@ -10,16 +10,34 @@ The folder is then built under a hidden temporary sibling (`staging_folder`) and
 place by `move_into_place`: a new folder by one rename; an existing one (`overwrite`) is renamed
 aside, the new one renamed in and only then the old one deleted, so a failure or an interrupt at
 any point before leaves the old folder as it was.
+
+A hidden folder under construction is named for the process that builds it,
+`.NAME.new-<host>-<pid>-<random>` (`staging_name`), so that one left by a killed process (a
+start or a sweep's worker, SIGKILLed) is recognised and removed the next time a folder of that
+name is built (`remove_stale_staging`): its host is this one and its process is gone. A folder
+renamed aside by an `--overwrite` that was killed is left alone: it may be the only copy of the
+old folder.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import re
+import secrets
 import shutil
+import socket
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 from zcam.config.errors import InputError
+
+log = logging.getLogger(__name__)
+
+STAGING_MARK = ".new-"
+_HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname())[:40] or "host"
+_TAGGED = re.compile(r"(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)-[A-Za-z0-9_]+")
 
 
 def _parent(folder: Path) -> Path:
@@ -52,9 +70,55 @@ def check_output_folder(
     return folder
 
 
+def staging_name(folder: Path, tag: str | None = None) -> str:
+    """The name of a hidden sibling of `folder` that this process builds it in."""
+    return f".{folder.name}{STAGING_MARK}{_HOST}-{os.getpid()}-{tag or secrets.token_hex(4)}"
+
+
+def _process_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def left_by_dead_process(name: str, folder: Path) -> bool:
+    """Whether `name` is a staging folder of `folder` (`staging_name`) whose process, on this
+    host, is gone."""
+    prefix = f".{folder.name}{STAGING_MARK}"
+    tagged = _TAGGED.fullmatch(name[len(prefix) :]) if name.startswith(prefix) else None
+    return bool(tagged and tagged["host"] == _HOST and _process_gone(int(tagged["pid"])))
+
+
+def remove_stale_staging(folder: Path, keep: Callable[[Path], bool] = lambda _: False) -> None:
+    """Remove the staging folders of `folder` left by processes that are gone (unless `keep`)."""
+    parent = _parent(folder)
+    try:
+        names = [entry.name for entry in os.scandir(parent)]
+    except OSError:
+        return
+    for name in names:
+        candidate = parent / name
+        if left_by_dead_process(name, folder) and not candidate.is_symlink():
+            if candidate.is_dir() and not keep(candidate):
+                log.info("removing %s, left by a process that was killed", candidate)
+                shutil.rmtree(candidate, ignore_errors=True)
+
+
 def staging_folder(folder: Path) -> Path:
-    """A new hidden folder beside `folder`, to build it in."""
-    return Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=_parent(folder)))
+    """A new hidden folder beside `folder`, to build it in (stale ones of killed processes are
+    removed first)."""
+    remove_stale_staging(folder)
+    while True:
+        staging = _parent(folder) / staging_name(folder)
+        try:
+            os.mkdir(staging, 0o700)
+        except FileExistsError:
+            continue
+        return staging
 
 
 def move_into_place(staging: Path, folder: Path, *, overwrite: bool = False) -> None:

@@ -49,14 +49,12 @@ its lock was stopped without being able to say so (killed, or its last record wr
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
 import math
 import os
 import queue
-import secrets
 import shutil
 import threading
 import time
@@ -78,6 +76,7 @@ from zcam.rig.errors import DamagedRun, InvalidFrame, StorageError
 from zcam.rig.plan import CheckedPlan, Event
 from zcam.rig.storage.folder import LOCK_NAME, Folder, lock_held, refuse_links
 from zcam.rig.storage.limits import check_claim
+from zcam.rig.storage.outputs import remove_stale_staging, staging_name
 
 log = logging.getLogger(__name__)
 
@@ -86,9 +85,6 @@ RECORD_NAME = "run.json"
 JOURNAL_NAME = "journal.jsonl"
 TRUTH_NAME = "truth.json"
 ARRAY_NAMES = {"frame": "frames.zarr", "dark": "darks.zarr"}
-STAGING_MARK = ".new-"
-STALE_STAGING_S = 60.0
-"""A staging folder this old, whose lock nobody holds, was left by a kill and is removed."""
 LEFTOVER_MEMBERS = frozenset({*ARRAY_NAMES.values(), LOCK_NAME, f".{RECORD_NAME}.tmp"})
 """What a folder left by a start killed before its run.json may hold (see `leftover_folder`)."""
 _HEX_DIGITS = frozenset("0123456789abcdef")
@@ -730,7 +726,8 @@ def check_new_run_folder(path: Path) -> None:
         raise InputError(f"{path}: parent folder {parent} does not exist")
     if not parent.is_dir():
         raise InputError(f"{path}: {parent} is not a folder")
-    probe = parent / f".{path.name}{STAGING_MARK}probe-{secrets.token_hex(4)}"
+    remove_stale_staging(path, keep=lock_held)
+    probe = parent / staging_name(path, "probe")
     try:
         os.mkdir(probe)
         os.rmdir(probe)
@@ -740,24 +737,10 @@ def check_new_run_folder(path: Path) -> None:
         ) from None
 
 
-def _remove_stale_staging(path: Path) -> None:
-    """Remove staging folders of `path` left by killed starts (old, and not locked)."""
-    parent = path.absolute().parent
-    prefix = f".{path.name}{STAGING_MARK}"
-    with contextlib.suppress(OSError):
-        for candidate in parent.iterdir():
-            if not candidate.name.startswith(prefix) or candidate.is_symlink():
-                continue
-            age_s = time.time() - candidate.lstat().st_mtime
-            if candidate.is_dir() and age_s > STALE_STAGING_S and not lock_held(candidate):
-                log.info("removing %s, left by a start that was killed", candidate)
-                shutil.rmtree(candidate, ignore_errors=True)
-
-
 def _make_staging(path: Path) -> Path:
     parent = path.absolute().parent
     while True:
-        staging = parent / f".{path.name}{STAGING_MARK}{secrets.token_hex(4)}"
+        staging = parent / staging_name(path)
         try:
             os.mkdir(staging)
         except FileExistsError:
@@ -804,7 +787,7 @@ class RunWriter:
         run_dir = Path(path)
         if run_dir.is_symlink() or run_dir.exists():
             raise InputError(f"{run_dir}: already exists; choose a new --out or add --resume")
-        _remove_stale_staging(run_dir)
+        remove_stale_staging(run_dir, keep=lock_held)
         staging = _make_staging(run_dir)
         folder = Folder(staging)
         try:

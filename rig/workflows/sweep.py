@@ -20,9 +20,20 @@ Where the tasks run:
   opens the run and reads its frames from the run's Zarr itself, and returns the small
   summary; the volume goes straight to DIR. A worker keeps its operators
   (`recon.reconstruct.OperatorCache`, one per worker thread), so the kernel, its spectrum and
-  the operator's eigenpairs are built once per geometry, not once per task. A worker that dies
-  mid-task has its task rescheduled by the scheduler (up to its `allowed-failures`).
+  the operator's eigenpairs are built once per geometry, not once per task.
 - without dask, in this process, one task after another (with a warning that says so).
+
+The local cluster is reachable by this user only (DESIGN.md §6, the threat model): its
+scheduler, nannies and workers listen on 127.0.0.1 over TLS with mutual authentication, with a
+certificate and key made for this sweep and held in memory (`distributed.security.Security
+.temporary()`, which needs `cryptography`, part of the `dask` extra), so another local user's
+client cannot connect, let alone run code; its dashboard is off.
+
+Lost workers end a sweep in bounded time: a task whose worker dies is retried up to
+`TASK_RETRIES` times and then fails with a line naming it; a sweep left with no worker for
+`NO_WORKER_S` (their nannies could not restart them) fails every task not yet finished; a local
+cluster whose workers die while it starts is started again, up to `CLUSTER_START_TRIES` times.
+The finished volumes are kept, so `--resume` completes the sweep.
 
 A finished volume is never recomputed: a task whose folder already holds a complete volume
 (volume folders appear by an atomic rename) returns its summary, so `resume=True` continues a
@@ -51,6 +62,7 @@ from zcam.config.errors import InputError
 from zcam.config.files import write_json_atomic
 from zcam.recon.operator import usable_cores
 from zcam.recon.reconstruct import OperatorCache
+from zcam.rig.errors import RigError
 from zcam.rig.storage.volume_figures import max_projections, write_comparison
 from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows.calibrate import RunSource, as_run
@@ -100,7 +112,9 @@ def setting_name(solver: str, lambda_rel: float, model: str) -> str:
 
 
 def _dask() -> Any | None:
+    """dask.distributed, or None when it (or `cryptography`, which its TLS needs) is missing."""
     try:
+        import cryptography  # noqa: F401
         import distributed
     except ImportError:
         return None
@@ -173,7 +187,7 @@ def reconstruct_many(
     out: str | Path,
     *,
     settings: Sequence[dict[str, Any]] | None = None,
-    scheduler: str | None = None,
+    scheduler: str | Any | None = None,
     n_workers: int | None = None,
     resume: bool = False,
     progress: bool = True,
@@ -195,8 +209,9 @@ def reconstruct_many(
         Dicts of ``solver``, ``lambda_rel`` and ``model`` (any left out, or None, take the
         `reconstruct` default). Default: one setting of defaults.
     scheduler
-        A dask scheduler address (``tcp://host:8786``); default: a `LocalCluster` sized to the
-        machine (`n_workers` processes of one thread, FFT threads cores // workers).
+        A dask scheduler address (``tcp://host:8786``) or cluster object (its security is
+        used); default: a `LocalCluster` sized to the machine (`n_workers` processes of one
+        thread, FFT threads cores // workers; `local_cluster`).
     resume
         Continue in an existing `out`, keeping every volume already finished there.
     callback
@@ -253,8 +268,9 @@ def reconstruct_many(
     distributed = _dask() if use_dask else None
     if use_dask and distributed is None:
         warnings.warn(
-            "dask.distributed is not installed, so the sweep runs its tasks one after another "
-            "in this process (pip install 'zcam[dask]' for a parallel sweep)",
+            "dask.distributed (or cryptography, for its TLS) is not installed, so the sweep runs "
+            "its tasks one after another in this process (pip install 'zcam[dask]' for a "
+            "parallel sweep)",
             stacklevel=2,
         )
     index: dict[str, Any] = {
@@ -324,7 +340,10 @@ def _record(
     index["tasks"] = [_task_entry(*labels[j], done[j]) for j in sorted(done)]
     write_json_atomic(out / INDEX_NAME, index)
     status = outcome["status"]
-    log.info("%s/%s: %s", *labels[k], status)
+    if status == "failed":
+        log.warning("%s/%s: failed: %s", *labels[k], outcome["error"])
+    else:
+        log.info("%s/%s: %s", *labels[k], status)
     if callback is not None and status != "failed":
         callback(
             TaskResult(
@@ -381,26 +400,88 @@ def dask_setup(worker: Any) -> None:
     import matplotlib.figure  # noqa: F401
 
 
+TASK_RETRIES = 3
+"""How many times a task is started again after its worker died running it (dask's
+`allowed-failures`); one more death fails it (`KilledWorker`)."""
+NO_WORKER_S = 60.0
+"""How long a sweep waits with no worker at all (killed, and their nannies could not restart
+them) before it fails the tasks not yet finished."""
+CLUSTER_START_TRIES = 3
+"""How many times a local cluster whose workers die while it starts is started afresh."""
+_POLL_S = 1.0
+"""How often a sweep with nothing finishing looks for its workers (a finished task is taken at
+once)."""
+
+
 def local_cluster(distributed: Any, workers: int) -> Any:
-    """A `LocalCluster` of `workers` processes with one thread each, with `QUIET_CLUSTER`'s
-    settings, each worker importing zcam as it starts (`PRELOAD`). Its workers start with
-    distributed's BLAS and OpenMP thread limits but glibc's own allocator settings:
-    distributed also sets MALLOC_TRIM_THRESHOLD_=65536, and setting it fixes glibc's mmap
-    threshold at 128 kB, so every FFT temporary above that (a plane's transform) is mapped,
-    faulted in and unmapped again; at the paper's size that made each FISTA iteration 37 %
-    slower."""
+    """A `LocalCluster` of `workers` processes with one thread each, on 127.0.0.1 over TLS
+    with a certificate of its own (see the module docstring), no dashboard, `QUIET_CLUSTER`'s
+    settings and `TASK_RETRIES`, each worker importing zcam as it starts (`PRELOAD`). Its
+    workers start with distributed's BLAS and OpenMP thread limits but glibc's own allocator
+    settings: distributed also sets MALLOC_TRIM_THRESHOLD_=65536, and setting it fixes glibc's
+    mmap threshold at 128 kB, so every FFT temporary above that (a plane's transform) is
+    mapped, faulted in and unmapped again; at the paper's size that made each FISTA iteration
+    37 % slower. A start whose workers die is tried again (`CLUSTER_START_TRIES`), then
+    refused with a RigError."""
     import dask
+    from distributed.security import Security
 
     environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}))
     environ.pop("MALLOC_TRIM_THRESHOLD_", None)
-    with dask.config.set({**QUIET_CLUSTER, "distributed.nanny.pre-spawn-environ": environ}):
-        return distributed.LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=":0",
-            preload=[PRELOAD],
-        )
+    config = {
+        **QUIET_CLUSTER,
+        "distributed.nanny.pre-spawn-environ": environ,
+        "distributed.scheduler.allowed-failures": TASK_RETRIES,
+    }
+    for tries_left in range(CLUSTER_START_TRIES - 1, -1, -1):
+        try:
+            with dask.config.set(config):
+                return distributed.LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    protocol="tls://",
+                    security=Security.temporary(),
+                    dashboard_address=None,
+                    preload=[PRELOAD],
+                )
+        except (RuntimeError, OSError) as error:
+            if not tries_left:
+                raise RigError(
+                    "dask LocalCluster",
+                    "start",
+                    detail=f"its workers died while it started, {CLUSTER_START_TRIES} times "
+                    f"({error}); run the sweep again (--resume keeps its finished volumes)",
+                ) from None
+            log.warning("the local dask cluster failed to start (%s); starting it again", error)
+    raise AssertionError("unreachable")
+
+
+def _lost_task(label: tuple[str, str], why: str) -> RigError:
+    return RigError(
+        f"sweep task {label[0]}/{label[1]}",
+        "reconstruct",
+        detail=f"{why}; --resume completes it",
+    )
+
+
+def _outcome(
+    distributed: Any, future: Any, spec: dict[str, Any], label: tuple[str, str]
+) -> dict[str, Any] | None:
+    """A finished future's outcome, its failure (a task whose workers kept dying named), or
+    None when its result was lost with its worker before it could be fetched (the scheduler
+    runs the task again, which finds its volume written: "kept")."""
+    try:
+        outcome: dict[str, Any] = future.result(timeout=_POLL_S)
+        return outcome
+    except TimeoutError:
+        return None
+    except distributed.KilledWorker:
+        why = f"its worker died {TASK_RETRIES + 1} times while running it"
+        return _failed(spec, _lost_task(label, why))
+    except Exception as error:
+        return _failed(spec, error)
 
 
 def _run_distributed(
@@ -409,7 +490,7 @@ def _run_distributed(
     labels: list[tuple[str, str]],
     index: dict[str, Any],
     out: Path,
-    scheduler: str | None,
+    scheduler: str | Any | None,
     n_workers: int | None,
     peak_bytes: int,
     progress: bool,
@@ -429,9 +510,10 @@ def _run_distributed(
             client = distributed.Client(scheduler, timeout="10s")
         except OSError as error:
             raise InputError(f"--scheduler {scheduler}: cannot connect ({error})") from None
-        index["scheduler"] = scheduler
-    log.info("dask dashboard: %s", client.dashboard_link)
+        index["scheduler"] = str(getattr(scheduler, "scheduler_address", scheduler))
+        log.info("dask dashboard: %s", client.dashboard_link)
     done: dict[int, dict[str, Any]] = {}
+    record_to = (labels, index, out, done, callback)
     try:
         futures = {
             client.submit(
@@ -442,15 +524,36 @@ def _run_distributed(
             ): k
             for k, spec in enumerate(specs)
         }
+        pending = set(futures)
+        no_worker_since: float | None = None
         with tqdm(total=len(specs), desc="sweep", unit="task", disable=not progress) as bar:
-            for future in distributed.as_completed(futures):
-                k = futures[future]
+            while pending:
                 try:
-                    outcome = future.result()
-                except Exception as error:
-                    outcome = _failed(specs[k], error)
-                _record(k, outcome, labels, index, out, done, callback)
-                bar.update(1)
+                    finished, pending = distributed.wait(
+                        pending, timeout=_POLL_S, return_when="FIRST_COMPLETED"
+                    )
+                except TimeoutError:
+                    finished = set()
+                for future in finished:
+                    k = futures[future]
+                    outcome = _outcome(distributed, future, specs[k], labels[k])
+                    if outcome is None:
+                        pending.add(future)
+                        continue
+                    _record(k, outcome, *record_to)
+                    bar.update(1)
+                if not pending or client.nthreads():
+                    no_worker_since = None
+                    continue
+                no_worker_since = no_worker_since or time.monotonic()
+                if time.monotonic() - no_worker_since > NO_WORKER_S:
+                    client.cancel(list(pending))
+                    why = f"the sweep had no dask worker for {NO_WORKER_S:g} s"
+                    for future in pending:
+                        k = futures[future]
+                        _record(k, _failed(specs[k], _lost_task(labels[k], why)), *record_to)
+                        bar.update(1)
+                    break
     finally:
         client.close()
         if cluster is not None:
