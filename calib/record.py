@@ -190,6 +190,15 @@ class Calibration:
         ):
             where = f"{source}: models.drift"
             _number(_field(drift_model, key, object, where), f"{where}.{key}")
+        for key in ("gap_half_range_mm", "gap_per_stage_mm"):
+            value = drift_model[key]
+            _expect(value != 0, f"{source}: models.drift.{key}", "a non-zero number (mm)", value)
+        _expect(
+            scale["gap_per_stage_mm"] != 0,
+            f"{source}: models.scale.gap_per_stage_mm",
+            "a non-zero gain",
+            scale["gap_per_stage_mm"],
+        )
         inputs = data.get("inputs", {})
         _expect(isinstance(inputs, dict), f"{source}: inputs", "an object", inputs)
 

@@ -12,6 +12,9 @@ A profile means what it says, so every value is strict and finite:
   of `inf` would switch the read-back check off);
 - integers fit in 64 bits; times (`Seconds`) are at most `MAX_SECONDS`, which `time.sleep` and
   the serial timeouts can honour;
+- physical values have physical bounds: a length (`Length`, a gap, a depth, a stage reading) is
+  at most `MAX_LENGTH_MM` in size, a pitch (`Pitch`, a mask cell, a pixel) lies in
+  `PITCH_RANGE_MM`, so that no later product of them overflows or vanishes (1e308 mm, 1e-300 mm);
 - a boolean is `true` or `false`, a string is a string.
 
 The types below carry pydantic's names (`PositiveFloat`, `NonNegativeInt`, …) with those rules
@@ -51,6 +54,14 @@ Bool = Annotated[bool, Strict()]
 Text = Annotated[str, Strict()]
 Seconds = Annotated[NonNegativeFloat, Field(le=MAX_SECONDS)]
 PositiveSeconds = Annotated[PositiveFloat, Field(le=MAX_SECONDS)]
+MAX_LENGTH_MM = 10_000.0
+"""The largest length a profile may state (a gap, a depth, a stage reading, a travel): 10 m."""
+PITCH_RANGE_MM = (1e-4, 100.0)
+"""The pitch of a mask cell or a sensor pixel: from 0.1 µm to 10 cm."""
+Length = Annotated[Finite, Field(ge=-MAX_LENGTH_MM, le=MAX_LENGTH_MM)]
+PositiveLength = Annotated[PositiveFloat, Field(le=MAX_LENGTH_MM)]
+NonNegativeLength = Annotated[NonNegativeFloat, Field(le=MAX_LENGTH_MM)]
+Pitch = Annotated[Finite, Field(ge=PITCH_RANGE_MM[0], le=PITCH_RANGE_MM[1])]
 
 
 def _path_text(value: Any) -> Any:

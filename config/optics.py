@@ -16,9 +16,11 @@ from zcam.config.base import (
     Bool,
     Finite,
     Int,
+    Length,
     NonNegativeInt,
-    PositiveFloat,
+    Pitch,
     PositiveInt,
+    PositiveLength,
     ProfilePath,
     Settings,
 )
@@ -28,23 +30,23 @@ class PinholeMask(Settings):
     """One open square cell of side `pitch_mm`."""
 
     kind: Literal["pinhole"] = "pinhole"
-    pitch_mm: PositiveFloat = 0.1
+    pitch_mm: Pitch = 0.1
 
 
 class StereoMask(Settings):
     """Two open cells `separation_mm` apart (centre to centre) along x."""
 
     kind: Literal["stereo"] = "stereo"
-    pitch_mm: PositiveFloat = 0.1
-    separation_mm: PositiveFloat = 1.0
+    pitch_mm: Pitch = 0.1
+    separation_mm: PositiveLength = 1.0
 
 
 class ApertureMask(Settings):
     """An open disc of `diameter_mm`, rasterized onto cells of `pitch_mm`."""
 
     kind: Literal["aperture"] = "aperture"
-    pitch_mm: PositiveFloat = 0.01
-    diameter_mm: PositiveFloat = 1.0
+    pitch_mm: Pitch = 0.01
+    diameter_mm: PositiveLength = 1.0
 
 
 class MSequenceMask(Settings):
@@ -55,7 +57,7 @@ class MSequenceMask(Settings):
     """
 
     kind: Literal["mseq"] = "mseq"
-    pitch_mm: PositiveFloat = 0.03
+    pitch_mm: Pitch = 0.03
     order: Annotated[Int, Field(ge=2, le=16)] = 8
     signed: Bool = False
 
@@ -64,7 +66,7 @@ class RandomMask(Settings):
     """Seeded random binary mask of `n_cells` × `n_cells`, open with probability `fill`."""
 
     kind: Literal["random"] = "random"
-    pitch_mm: PositiveFloat = 0.03
+    pitch_mm: Pitch = 0.03
     n_cells: Annotated[PositiveInt, Field(le=10_000)] = 64
     fill: Annotated[Finite, Field(gt=0.0, lt=1.0)] = 0.5
     seed: NonNegativeInt = 0
@@ -74,7 +76,7 @@ class MuraMask(Settings):
     """Modified uniformly redundant array of prime side `size` (size ≡ 1 mod 4)."""
 
     kind: Literal["mura"] = "mura"
-    pitch_mm: PositiveFloat = 0.03
+    pitch_mm: Pitch = 0.03
     size: Annotated[PositiveInt, Field(le=10_000)] = 101
 
     @field_validator("size")
@@ -93,7 +95,7 @@ class FileMask(Settings):
     """
 
     kind: Literal["file"] = "file"
-    pitch_mm: PositiveFloat
+    pitch_mm: Pitch
     path: ProfilePath
 
 
@@ -106,7 +108,7 @@ MaskSettings = Annotated[
 class SensorSettings(Settings):
     """The image sensor: pixel pitch, shape as (rows, columns) and bit depth."""
 
-    pixel_pitch_mm: PositiveFloat = 0.0768
+    pixel_pitch_mm: Pitch = 0.0768
     shape: tuple[PositiveInt, PositiveInt] = (114, 171)
     bit_depth: Literal[8, 10, 12, 14, 16] = 12
 
@@ -134,15 +136,18 @@ class GeometrySettings(Settings):
     approaches and homing are refused when they could bring the gap below it.
     """
 
-    gap_at_stage_zero_mm: Finite = 0.0
+    gap_at_stage_zero_mm: Length = 0.0
     gap_per_stage_mm: Finite = 1.0
-    min_safe_gap_mm: PositiveFloat = 0.5
+    min_safe_gap_mm: PositiveLength = 0.5
 
     @field_validator("gap_per_stage_mm")
     @classmethod
     def _nonzero_gain(cls, gain: float) -> float:
-        if gain == 0:
-            raise ValueError("expected a finite, non-zero gain (±1 for a nominal stage)")
+        if not 1e-3 <= abs(gain) <= 1e3:
+            raise ValueError(
+                f"expected a finite, non-zero gain of magnitude 0.001 to 1000 (±1 for a nominal "
+                f"stage), got {gain}"
+            )
         return gain
 
     def gap_mm(self, stage_mm: float) -> float:

@@ -20,10 +20,10 @@ from pydantic import Field, field_validator, model_validator
 
 from zcam.config.base import (
     Int,
-    NonNegativeFloat,
     NonNegativeInt,
-    PositiveFloat,
+    NonNegativeLength,
     PositiveInt,
+    PositiveLength,
     PositiveSeconds,
     Seconds,
     Settings,
@@ -33,13 +33,13 @@ from zcam.config.base import (
 class PlanSettings(Settings):
     """A z-stack plan, in gaps (mm)."""
 
-    gap_near_mm: PositiveFloat = 5.0
-    gap_far_mm: PositiveFloat = 10.0
+    gap_near_mm: PositiveLength = 5.0
+    gap_far_mm: PositiveLength = 10.0
     n_positions: Annotated[Int, Field(ge=1, le=100_000)] = 64
     spacing: Literal["inverse", "linear", "explicit"] = "inverse"
-    gaps_mm: Annotated[tuple[PositiveFloat, ...], Field(max_length=100_000)] = ()
+    gaps_mm: Annotated[tuple[PositiveLength, ...], Field(max_length=100_000)] = ()
     approach: Literal["from_near", "from_far"] = "from_near"
-    overshoot_mm: NonNegativeFloat = 0.05
+    overshoot_mm: NonNegativeLength = 0.05
     settle_s: Seconds = 0.05
     exposure_s: PositiveSeconds = 0.005
     n_average: Annotated[PositiveInt, Field(le=10_000)] = 1

@@ -76,6 +76,14 @@ class Profile(Settings):
     @model_validator(mode="after")
     def _sensor_stays_behind_the_mask(self) -> Profile:
         check_homing_geometry(self.stage, self.geometry, self.plan)
+        if self.sim is not None:
+            error_mm, safe_mm = self.sim.truth.gap_error_mm, self.geometry.min_safe_gap_mm
+            if not error_mm < safe_mm:
+                raise ValueError(
+                    f"sim.truth.gap_error_mm: expected less than geometry.min_safe_gap_mm "
+                    f"({safe_mm} mm), the margin the soft limits keep from the mask, got "
+                    f"{error_mm} mm: the simulated sensor could reach the mask"
+                )
         return self
 
 

@@ -23,7 +23,14 @@ from typing import Literal
 
 from pydantic import model_validator
 
-from zcam.config.base import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Settings
+from zcam.config.base import (
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    PositiveLength,
+    Settings,
+)
 
 DEFAULT_LAMBDA_REL = {"fista": 0.003, "tikhonov": 0.003, "tv": 0.0003}
 DEFAULT_TOL = 0.0
@@ -32,8 +39,8 @@ DEFAULT_TOL = 0.0
 class ReconSettings(Settings):
     """How to turn a stack into a volume."""
 
-    depth_near_mm: PositiveFloat = 5.0
-    depth_far_mm: PositiveFloat = 10.0
+    depth_near_mm: PositiveLength = 5.0
+    depth_far_mm: PositiveLength = 10.0
     solver: Literal["tikhonov", "fista", "tv"] = "fista"
     lambda_rel: PositiveFloat | None = None
     iterations: PositiveInt = 50

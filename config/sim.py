@@ -31,8 +31,10 @@ from zcam.config.base import (
     Int,
     NonNegativeFloat,
     NonNegativeInt,
+    NonNegativeLength,
     PositiveFloat,
     PositiveInt,
+    PositiveLength,
     ProfilePath,
     Settings,
     Text,
@@ -316,13 +318,13 @@ class TruthSettings(Settings):
     each axis.
     """
 
-    gap_error_mm: NonNegativeFloat = 0.0
+    gap_error_mm: NonNegativeLength = 0.0
     steps_error_rel: Annotated[Finite, Field(gt=-0.5, lt=0.5)] = 0.0
-    backlash_mm: NonNegativeFloat = 0.0
+    backlash_mm: NonNegativeLength = 0.0
     drift_px: NonNegativeFloat = 0.0
     drift_order: Annotated[Int, Field(ge=1, le=5)] = 2
     leadscrew_px: NonNegativeFloat = 0.0
-    lead_mm: PositiveFloat = 1.0
+    lead_mm: PositiveLength = 1.0
     tilt: Annotated[Finite, Field(ge=0.0, le=0.1)] = 0.0
 
 

@@ -42,6 +42,7 @@ from zcam.config.base import (
     Bool,
     Finite,
     Int,
+    Length,
     NonNegativeFloat,
     PositiveFloat,
     PositiveInt,
@@ -79,6 +80,8 @@ def check_port(port: str, port_url: bool) -> str:
     """Refuse a port that is not `sim`, a serial device path or (with `port_url`) a pyserial URL."""
     if port != port.strip():
         raise ValueError(f"expected no spaces around the port, got {port!r}")
+    if any(not ch.isprintable() for ch in port):
+        raise ValueError(f"expected a device path without control characters, got {port!r}")
     if not port:
         raise ValueError("expected a serial device (/dev/ttyUSB0, COM3) or 'sim'")
     if "://" in port:
@@ -102,13 +105,13 @@ class _StageCommon(Settings):
     port: Text = SIM_PORT
     port_url: Bool = False
     baudrate: Annotated[PositiveInt, Field(le=100_000_000)] = 115200
-    soft_limits_mm: tuple[Finite, Finite] = (1.0, 12.0)
+    soft_limits_mm: tuple[Length, Length] = (1.0, 12.0)
     position_tolerance_mm: PositiveFloat = 0.002
     timeout_margin_s: PositiveSeconds = 1.0
     reply_timeout_s: PositiveSeconds = 0.5
     connect_timeout_s: PositiveSeconds = 3.0
-    max_speed_mm_s: PositiveFloat = 10.0
-    accel_mm_s2: PositiveFloat = 100.0
+    max_speed_mm_s: Annotated[Finite, Field(ge=1e-3, le=1e4)] = 10.0
+    accel_mm_s2: Annotated[Finite, Field(ge=1e-3, le=1e7)] = 100.0
     homing_speed_mm_s: PositiveFloat = 5.0
     homing_travel_mm: PositiveFloat = 20.0
     home_direction: Literal["positive", "negative"] = "positive"

@@ -132,7 +132,10 @@ class Truth:
             "leadscrew_phase_rad",
             "tilt",
         )
-        return cls(**{k: tuple(v) if k in tuples else v for k, v in record.items()})
+        try:
+            return cls(**{k: tuple(v) if k in tuples else v for k, v in record.items()})
+        except TypeError as exc:
+            raise InputError(f"{path}: not a truth.json zcam wrote ({exc})") from None
 
 
 def _smooth_drift(rng: np.random.Generator, peak_px: float, order: int) -> tuple[float, ...]:

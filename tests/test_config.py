@@ -53,7 +53,7 @@ def test_issue_example_line_for_reversed_soft_limits():
         ),
         (
             "[sensor]\npixel_pitch_mm = -1\n",
-            "rig.toml: sensor.pixel_pitch_mm: expected greater than 0, got -1",
+            "rig.toml: sensor.pixel_pitch_mm: expected at least 0.0001, got -1",
         ),
         ('[mask]\nkind = "mura"\nsize = 8\n', "rig.toml: mask.size: expected a prime"),
         (

@@ -23,7 +23,7 @@ import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any, NoReturn
 
-from zcam.config.errors import InputError
+from zcam.config.errors import InputError, printable
 from zcam.config.files import software_version
 from zcam.rig.errors import AcquisitionStopped, ExitCode, PortBusy, RigError, exit_code
 
@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
 def say(message: str) -> None:
     """One problem or note for the user: each line on stderr, prefixed `zcam: `."""
     for line in str(message).splitlines() or [""]:
-        print(f"zcam: {line}", file=sys.stderr)
+        print(f"zcam: {printable(line)}", file=sys.stderr)
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:

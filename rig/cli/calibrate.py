@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 
 def check_out(out: Path) -> None:
     """Refuse an --out that cannot be written, before any fitting or acquisition."""
+    from zcam.rig.storage.outputs import check_writable
+
     if out.is_dir():
         raise InputError(f"--out {out}: expected a calibration file name, got a folder")
     if out.exists():
@@ -48,6 +50,7 @@ def check_out(out: Path) -> None:
         )
     if not out.parent.is_dir():
         raise InputError(f"--out {out}: the folder {out.parent} does not exist")
+    check_writable(out.parent, f"--out {out}")
 
 
 def check_options(args: argparse.Namespace) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from zcam.config.errors import printable
 from zcam.rig.errors import ExitCode
 
 
@@ -40,10 +41,10 @@ def _command(args: argparse.Namespace) -> int:
             value = "; ".join(f"{k} {v}" for k, v in value.items())
         elif isinstance(value, float):
             value = f"{value:.4f}"
-        print(f"{key}: {value}")
+        print(f"{key}: {printable(str(value))}")
     print(f"problems: {len(summary['problems'])}")
     for problem in summary["problems"]:
-        print(f"  {problem}")
+        print(f"  {printable(problem)}")
     return code
 
 

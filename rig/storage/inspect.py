@@ -4,7 +4,8 @@ Problems are the frames that cannot be used: a journal line whose chunk is missi
 chunk"), cut short or does not match its checksum, a journal whose last line was cut off, and
 the planned frames never taken, once the run is no longer acquiring (a run whose record says
 "running" while no process holds it was killed: it is reported interrupted, and its missing
-frames count). Saturated pixels are reported per frame, as a note rather than a problem.
+frames count, and a session that never recorded its end reads "interrupted" too). Saturated
+pixels are reported per frame, as a note rather than a problem.
 """
 
 from __future__ import annotations
@@ -45,9 +46,19 @@ def inspect_run(run_dir: str | Path) -> dict[str, Any]:
         "max_readback_error_mm": float(max(errors_mm)) if errors_mm else None,
         "retried_frames": sum(1 for e in run.journal if e.get("attempts", 1) > 1),
         "saturated_frames": {str(k): n for k, n in run.saturated().items()},
-        "sessions": [
-            f"{s.get('kind', '?')}: {s.get('outcome', 'running')}"
-            for s in run.record.get("sessions", [])
-        ],
+        "sessions": _sessions(run.record.get("sessions", []), status),
         "problems": problems,
     }
+
+
+def _sessions(sessions: list[dict[str, Any]], status: str) -> list[str]:
+    """`kind: outcome` per session; one without an outcome is running only while the run is."""
+    last = len(sessions) - 1
+    return [
+        f"{session.get('kind', '?')}: "
+        + str(
+            session.get("outcome")
+            or ("running" if k == last and status == "running" else "interrupted")
+        )
+        for k, session in enumerate(sessions)
+    ]

@@ -31,6 +31,7 @@ import numpy as np
 import tifffile
 
 from zcam.config.errors import InputError
+from zcam.rig.storage.outputs import check_writable
 from zcam.rig.storage.runs import open_run
 from zcam.rig.storage.volumes import cartesian_axes_records, open_volume
 
@@ -44,6 +45,7 @@ def _check_target(path: Path) -> None:
         raise InputError(f"{path}: already exists; choose another file name")
     if not path.parent.is_dir():
         raise InputError(f"{path}: folder {path.parent} does not exist")
+    check_writable(path.parent, str(path))
     if not path.name.lower().endswith(OME_SUFFIXES):
         warnings.warn(
             f"{path}: the name does not end .ome.tif or .ome.tiff, so Fiji and other OME "

@@ -2,8 +2,10 @@
 
 Every command that writes a folder (`zcam reconstruct --out`, a sweep's `--out`,
 `zcam calibrate --report`) checks it before any work with `check_output_folder`: its parent
-must exist, it must not be a file, and an existing folder is refused unless the caller replaces
-it (`overwrite`) or continues it (`resume`). The refusal is one line that names the option and
+must exist, it must not be a file, an existing folder is refused unless the caller replaces
+it (`overwrite`) or continues it (`resume`), and a file must be makeable where it goes
+(`check_writable`, also used for the files that `calibrate`, `export` and `import` write: a
+read-only file system is refused before the work, not met as a raw OSError after it). The refusal is one line that names the option and
 the path (`--out vol: already exists; …`).
 
 The folder is then built under a hidden temporary sibling (`staging_folder`) and moved into
@@ -67,7 +69,19 @@ def check_output_folder(
         raise InputError(
             f"{option} {folder}: already exists; choose another folder or {replace} to replace it"
         )
+    check_writable(folder if resume and folder.is_dir() else _parent(folder), f"{option} {folder}")
     return folder
+
+
+def check_writable(folder: Path, what: str) -> None:
+    """Refuse, in one line naming `what`, a folder in which no file can be made (a read-only
+    file system, no permission): tried for real, with a hidden file made and removed."""
+    probe = Path(folder) / f".zcam-probe-{os.getpid()}-{secrets.token_hex(4)}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600))
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"{what}: cannot write in {folder} ({exc.strerror})") from None
 
 
 def staging_name(folder: Path, tag: str | None = None) -> str:

@@ -326,6 +326,30 @@ def _read_json_member(folder: Folder, name: str, what: str) -> Any:
         raise InputError(f"{path}: cannot read the {what} ({exc})") from None
 
 
+def check_truth(run_dir: Path) -> None:
+    """Refuse a run whose truth.json (the simulated rig's, when there is one) is not what the
+    simulator writes: an object of schema 1 or 2 whose values are finite numbers or lists of
+    them."""
+    path = Path(run_dir) / TRUTH_NAME
+    with Folder(run_dir) as folder:
+        if not folder.exists((TRUTH_NAME,)):
+            return
+        truth = _read_json_member(folder, TRUTH_NAME, "simulator's truth")
+    _expect(truth, isinstance(truth, dict), str(path), "the simulator's truth (a JSON object)")
+    schema = truth.get("schema")
+    _expect(schema, schema in (1, 2) and type(schema) is int, f"{path}: schema", "1 or 2")
+    for key in ("gap_at_stage_zero_mm", "gap_per_stage_mm"):
+        _expect(truth.get(key), key in truth, f"{path}: {key}", "a number (mm)")
+    for key, value in truth.items():
+        values = value if isinstance(value, list) else [value]
+        _expect(
+            value,
+            all(_is_finite_number(v) for v in values),
+            f"{path}: {key}",
+            "a finite number or a list of them",
+        )
+
+
 def read_record(run_dir: Path) -> dict[str, Any]:
     """The run record, refusing a folder that is not a run, a newer schema or a bad structure."""
     run_dir = Path(run_dir)
@@ -663,6 +687,7 @@ def open_run(path: str | Path) -> Run:
     record = read_record(run_dir)
     refuse_links(run_dir)
     profile = validate_profile(record["profile"], source=f"{run_dir / RECORD_NAME}: profile")
+    check_truth(run_dir)
     entries, torn = _read_run_journal(run_dir, record)
     by_slot = latest_by_slot(entries)
     order = sorted(by_slot, key=lambda slot: (slot[0] != "frame", slot[1]))

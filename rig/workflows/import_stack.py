@@ -33,6 +33,7 @@ from zcam.rig.plan import CheckedPlan, expand_plan
 from zcam.rig.storage import importers
 from zcam.rig.storage.importers import SourceFormat, SourceStack
 from zcam.rig.storage.limits import check_claim
+from zcam.rig.storage.outputs import check_writable
 from zcam.rig.storage.runs import Run, RunWriter, now_iso, open_run
 
 DEFAULT_PROFILE = "sim"
@@ -105,6 +106,7 @@ def validate_request(request: ImportRequest) -> None:
         raise InputError(f"--out {out}: already exists; choose a new folder")
     if not out.absolute().parent.is_dir():
         raise InputError(f"--out {out}: the folder {out.absolute().parent} does not exist")
+    check_writable(out.absolute().parent, f"--out {out}")
     _finite_positive(request.pixel_pitch_mm, "--pixel-pitch-mm")
     _finite_positive(request.mask_pitch_mm, "--mask-pitch-mm")
     if request.mask_cells_file is not None and request.mask_pitch_mm is None:

@@ -268,9 +268,9 @@ def reconstruct_many(
     distributed = _dask() if use_dask else None
     if use_dask and distributed is None:
         warnings.warn(
-            "dask.distributed (or cryptography, for its TLS) is not installed, so the sweep runs "
-            "its tasks one after another in this process (pip install 'zcam[dask]' for a "
-            "parallel sweep)",
+            "dask.distributed is not installed (or cryptography, which its TLS needs, is not), "
+            "so the sweep runs its tasks one after another in this process (pip install "
+            "'zcam[dask]' for a parallel sweep)",
             stacklevel=2,
         )
     index: dict[str, Any] = {
