@@ -243,13 +243,44 @@ def random_cells(n_cells: int, fill: float, seed: int) -> np.ndarray:
     return (np.random.default_rng(seed).random((n_cells, n_cells)) < fill).astype(np.float64)
 
 
+MAX_MASK_IMAGE_PIXELS = 100_000_000
+"""The most pixels a mask image may have (a sensor's own cap): its header is checked before
+it is decoded, so a PNG or TIFF that claims 40000 × 40000 pixels in a few bytes is refused."""
+
+
+def _image_pixels(path: Path) -> int:
+    """The pixels a PNG's IHDR or a TIFF's page headers say the image has."""
+    import tifffile
+
+    if path.suffix.lower() in (".tif", ".tiff"):
+        try:
+            with tifffile.TiffFile(path) as tif:
+                return sum(math.prod(page.shape) for page in tif.pages)
+        except (tifffile.TiffFileError, ValueError, IndexError) as exc:
+            raise InputError(f"{path}: cannot read as a TIFF image ({exc})") from None
+    with open(path, "rb") as handle:
+        head = handle.read(24)
+    if head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise InputError(f"{path}: cannot read as an image (expected PNG or TIFF)")
+    return int.from_bytes(head[16:20], "big") * int.from_bytes(head[20:24], "big")
+
+
 def read_mask_image(path: Path) -> np.ndarray:
-    """Transmission cells from a PNG or TIFF image: grayscale value divided by the maximum."""
+    """Transmission cells from a PNG or TIFF image: grayscale value divided by the maximum.
+    Only a plain file is opened (a FIFO would block), and one whose header claims more than
+    `MAX_MASK_IMAGE_PIXELS` is refused before it is decoded."""
     import cv2
     import tifffile
 
     if not path.exists():
         raise InputError(f"{path}: mask image not found")
+    if not path.is_file():
+        raise InputError(f"{path}: expected a mask image file, got a folder, FIFO or device")
+    pixels = _image_pixels(path)
+    if pixels > MAX_MASK_IMAGE_PIXELS:
+        raise InputError(
+            f"{path}: the mask image claims {pixels} pixels, more than {MAX_MASK_IMAGE_PIXELS}"
+        )
     if path.suffix.lower() in (".tif", ".tiff"):
         image = tifffile.imread(path)
     else:

@@ -56,6 +56,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
+    from zcam.config.errors import InputError
     from zcam.config.profile import (
         ProfileError,
         load_profile,
@@ -73,6 +74,13 @@ def _check(args: argparse.Namespace) -> int:
             plan = checked_plan(profile)
     except ProfileError as exc:
         lines.extend(exc.lines)
+    if not lines and profile.mask.kind == "file":
+        from zcam.recon.masks import mask_from_settings
+
+        try:
+            mask_from_settings(profile.mask)  # read and sized as acquire and reconstruct will
+        except InputError as exc:
+            lines.append(f"{source}: mask.path: {exc}")
     if lines:
         raise ProfileError(lines)
     low, high = plan.soft_limits_mm

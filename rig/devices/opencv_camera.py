@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
+import stat
 import threading
 import time
 from collections.abc import Callable
@@ -77,6 +79,21 @@ def is_file_pattern(source: int | str, backend: str) -> bool:
     if not isinstance(source, str) or backend not in ("images", "any"):
         return False
     return "%" in source and Path(source).suffix.lower() in IMAGE_SUFFIXES
+
+
+def refuse_blocking_source(source: int | str, name: str) -> None:
+    """Refuse a source path that is a FIFO or a socket: OpenCV's open of one blocks in C, where
+    neither a timeout nor Ctrl-C reaches it. Devices (/dev/video0), files and URLs pass."""
+    if not isinstance(source, str) or "://" in source:
+        return
+    try:
+        mode = os.stat(source).st_mode
+    except (OSError, ValueError):
+        return
+    if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+        raise CameraError(
+            name, "open", detail=f"source {source!r} is a FIFO or socket, not a camera or file"
+        )
 
 
 class FileSequence:
@@ -244,6 +261,7 @@ class OpenCVCameraDriver:
     def open(self) -> None:
         """Open the source, apply raw mode, exposure mode and gain, read the first frame."""
         settings = self.settings
+        refuse_blocking_source(settings.source, self.name)
         capture: Any = (
             FileSequence(str(settings.source))
             if is_file_pattern(settings.source, settings.backend)

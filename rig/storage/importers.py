@@ -34,8 +34,11 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import math
+import os
+import stat
 import struct
 import warnings
 import xml.etree.ElementTree as ET
@@ -75,7 +78,7 @@ class SourceStack:
     """
 
     format: SourceFormat
-    frames: np.ndarray
+    frames: np.ndarray | StoredFrames
     files: tuple[Path, ...]
     gaps_mm: np.ndarray | None = None
     stage_mm: np.ndarray | None = None
@@ -98,12 +101,26 @@ class FileDigest:
         return {"path": str(self.path), "size": self.size, "sha256": self.sha256}
 
 
+def open_regular(path: Path) -> io.BufferedReader:
+    """`path` opened for reading once it is known to be a plain file: a FIFO (or a device)
+    named as a source file would block the open, or a read, forever. InputError otherwise."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise InputError(f"{path}: expected a plain file, got a FIFO, socket or device")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def file_digest(path: Path) -> FileDigest:
     """Size and sha256 of a file, read in 1 MiB blocks."""
     digest = hashlib.sha256()
     size = 0
     try:
-        with open(path, "rb") as handle:
+        with open_regular(path) as handle:
             while block := handle.read(1 << 20):
                 digest.update(block)
                 size += len(block)
@@ -214,7 +231,8 @@ def _positive_scalar(value: Any, where: str) -> float:
 def _csv_rows(path: Path, columns: int) -> list[tuple[int, list[str]]]:
     """(line number, fields) of every non-blank row, the header (if any) dropped."""
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        with open_regular(path) as handle:
+            text = handle.read().decode("utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read as a CSV text file ({exc})") from None
     rows = []
@@ -301,7 +319,7 @@ _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
 def png_claim(path: Path) -> int:
     """Bytes a PNG's IHDR says its decoded image holds (InputError when it has none)."""
     try:
-        with open(path, "rb") as handle:
+        with open_regular(path) as handle:
             head = handle.read(26)
     except OSError as exc:
         raise InputError(f"{path}: cannot read ({exc.strerror})") from None
@@ -323,13 +341,88 @@ NPZ_KEYS = ("frames", "gaps_mm", "pixel_pitch_mm", "mask_cells", "mask_pitch_mm"
 """The keys of an .npz source that `read_npz` reads."""
 
 
+class StoredFrames:
+    """The frames (N, H, W) of an uncompressed .npy member of a file, read one at a time from
+    the file as they are indexed (`frames[k]`, a new array): an import holds one frame of them,
+    not the stack. Supports what an import asks of its frames: shape, dtype, len, max."""
+
+    ndim = 3
+
+    def __init__(self, path: Path, offset: int, shape: tuple[int, ...], dtype: np.dtype) -> None:
+        self.path, self.offset, self.dtype = path, offset, np.dtype(dtype)
+        self.shape = tuple(int(n) for n in shape)
+        self.size = math.prod(self.shape)
+        self._frame_bytes = math.prod(self.shape[1:]) * self.dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if not 0 <= k < self.shape[0]:
+            raise IndexError(k)
+        frame = np.empty(self.shape[1:], self.dtype)
+        view = frame.data.cast("B")
+        with open_regular(self.path) as handle:
+            handle.seek(self.offset + k * self._frame_bytes)
+            done = 0
+            while done < len(view):
+                count = handle.readinto(view[done:])
+                if not count:
+                    raise InputError(f"{self.path}: the frames end early (at frame {k})")
+                done += count
+        return frame
+
+    def max(self) -> Any:
+        return max(self[k].max() for k in range(len(self)))
+
+
+def _stored_member(path: Path, name: str) -> StoredFrames | None:
+    """The array of an uncompressed (ZIP_STORED), C-order .npy member of an archive, as
+    `StoredFrames`. None when the member is compressed, Fortran-ordered, not 3-D or absent (it
+    is then read whole)."""
+    with zipfile.ZipFile(path) as archive:
+        try:
+            info = archive.getinfo(name)
+        except KeyError:
+            return None
+        if info.compress_type != zipfile.ZIP_STORED:
+            return None
+    with open(path, "rb") as handle:
+        handle.seek(info.header_offset)
+        local = handle.read(30)
+        if len(local) < 30 or local[:4] != b"PK\x03\x04":
+            return None
+        name_length, extra_length = struct.unpack("<HH", local[26:30])
+        handle.seek(info.header_offset + 30 + name_length + extra_length)
+        version = np.lib.format.read_magic(handle)
+        read_header = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, fortran, dtype = read_header(handle)
+        offset = handle.tell()
+    if fortran or dtype.hasobject or len(shape) != 3 or not math.prod(shape):
+        return None
+    return StoredFrames(path, offset, shape, dtype)
+
+
 def read_npz(path: Path) -> SourceStack:
-    """A numpy archive with `frames` and `gaps_mm` (and optional pitches and mask cells)."""
+    """A numpy archive with `frames` and `gaps_mm` (and optional pitches and mask cells); an
+    uncompressed `frames` (np.savez's) is read frame by frame as it is written (`StoredFrames`),
+    not loaded whole."""
     check_npz_claims(path)
     try:
+        frames_map = _stored_member(path, "frames.npy")
         with np.load(path, allow_pickle=False) as archive:
-            data = {key: archive[key] for key in archive.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            data = {
+                key: archive[key]
+                for key in archive.files
+                if not (key == "frames" and frames_map is not None)
+            }
+        if frames_map is not None:
+            data["frames"] = frames_map
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, struct.error) as exc:
         raise InputError(f"{path}: cannot read as a numpy .npz archive ({exc})") from None
     if "frames" not in data:
         raise InputError(
@@ -343,10 +436,10 @@ def read_npz(path: Path) -> SourceStack:
             f"(zcam reads {', '.join(NPZ_KEYS)})",
             stacklevel=2,
         )
-    frames = np.asarray(data["frames"])
+    frames = data["frames"]
     if frames.ndim != 3:
         raise InputError(f"{path}: npz key 'frames': expected shape (N, H, W), got {frames.shape}")
-    frames = frames.astype(frame_dtype(frames.dtype, f"{path}: npz key 'frames'"), copy=False)
+    frame_dtype(frames.dtype, f"{path}: npz key 'frames'")  # stored so, frame by frame
     gaps = data.get("gaps_mm")
     mask_cells = data.get("mask_cells")
     return SourceStack(
@@ -529,7 +622,7 @@ def folder_csv(folder: Path, mapping: Path | None) -> Path:
     """The CSV mapping a folder's file names to gaps: the one given, or the folder's only one."""
     if mapping is not None:
         return mapping
-    found = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".csv")
+    found = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".csv" and p.is_file())
     if len(found) != 1:
         raise InputError(
             f"{folder}: expected one CSV of `file,gap_mm` rows in the folder (or --gaps-mm FILE), "

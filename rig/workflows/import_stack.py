@@ -55,15 +55,48 @@ class Orientation:
     flip_y: bool = False
     transpose: bool = False
 
-    def apply(self, frames: np.ndarray) -> np.ndarray:
-        """Frames (N, H, W) reoriented, C-contiguous."""
+    def frame(self, frame: np.ndarray) -> np.ndarray:
+        """One frame (H, W) reoriented: a view (the writer stores it C-contiguous)."""
         if self.transpose:
-            frames = frames.transpose(0, 2, 1)
+            frame = frame.T
         if self.flip_x:
-            frames = frames[:, :, ::-1]
+            frame = frame[:, ::-1]
         if self.flip_y:
-            frames = frames[:, ::-1, :]
-        return np.ascontiguousarray(frames)
+            frame = frame[::-1, :]
+        return frame
+
+    def frame_shape(self, shape: tuple[int, ...]) -> tuple[int, int]:
+        """The (H, W) of a reoriented frame of source (N, H, W) `shape`."""
+        rows, columns = shape[1], shape[2]
+        return (columns, rows) if self.transpose else (rows, columns)
+
+
+class ResolvedFrames:
+    """The source's frames in ascending gap and reoriented, produced one at a time as they are
+    indexed: the import never holds the reordered stack (nor, for an `.npz`, the source's)."""
+
+    ndim = 3
+
+    def __init__(
+        self,
+        frames: np.ndarray | importers.StoredFrames,
+        order: np.ndarray,
+        orientation: Orientation,
+    ) -> None:
+        self._frames, self._order, self._orientation = frames, order, orientation
+        self.dtype = np.dtype(frames.dtype)
+        rows, columns = orientation.frame_shape(tuple(frames.shape))
+        self.shape: tuple[int, int, int] = (len(order), rows, columns)
+        self.size = math.prod(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        return self._orientation.frame(self._frames[int(self._order[k])])
+
+    def max(self) -> Any:
+        return self._frames.max()
 
 
 @dataclass(frozen=True)
@@ -86,7 +119,7 @@ class ImportRequest:
 class ResolvedStack:
     """Frames in ascending gap with one gap, stage reading and exposure each."""
 
-    frames: np.ndarray
+    frames: ResolvedFrames
     gaps_mm: np.ndarray
     stage_mm: np.ndarray
     exposure_s: np.ndarray
@@ -210,7 +243,7 @@ def resolve_stack(stack: SourceStack, request: ImportRequest) -> ResolvedStack:
     if gaps.size > 1 and gaps[1] < gaps[0]:
         order = order[::-1]
     return ResolvedStack(
-        request.orientation.apply(stack.frames[order]),
+        ResolvedFrames(stack.frames, order, request.orientation),
         gaps[order],
         stage[order],
         exposure[order],
@@ -313,7 +346,7 @@ def _file_mask(pitch_mm: float | None) -> dict[str, Any]:
     return {"kind": "file", "pitch_mm": pitch_mm, "path": MASK_FILE_NAME}
 
 
-def bit_depth(frames: np.ndarray, profile_bits: int) -> int:
+def bit_depth(frames: ResolvedFrames, profile_bits: int) -> int:
     """Bit depth of integer frames: 8 for 8-bit, else the profile's if the data fit it, else 16."""
     if frames.dtype.itemsize == 1:
         return 8
@@ -357,7 +390,9 @@ def write_run(
     events = expand_plan(profile.plan, profile.geometry)
     plan = CheckedPlan(events, profile.stage.soft_limits_mm)
     frames = resolved.frames
-    writer = RunWriter.create(path, profile, plan, tuple(frames.shape[1:]), frames.dtype)
+    dtype = importers.frame_dtype(frames.dtype, str(imported["source"]))
+    _, rows, columns = frames.shape
+    writer = RunWriter.create(path, profile, plan, (rows, columns), dtype)
     try:
         if cells is not None:
             tifffile.imwrite(path / MASK_FILE_NAME, cells.astype(np.float32))
