@@ -16,7 +16,7 @@ there is no lock file and no service (POSIX only: flock and AF_UNIX). Socket pat
 named by a short hash of the device path, and a runtime folder too deep for that falls back to
 `/tmp/zcam-<uid>`.
 
-Other local users must not reach any of it (DESIGN.md §6, the threat model): a runtime folder
+Other local users must not reach any of it (DESIGN.md §6a, the threat model): a runtime folder
 is made mode 0700 and, made or found, used only when it is a folder (not a link) owned by this
 user with no permission for group or others; any other is refused in one line (`InputError`),
 since another user who made `/tmp/zcam-<uid>` first could plant links or sockets in it. Lock

@@ -31,7 +31,7 @@ move against its own profile before anything is sent (the service's driver check
 and refuses a service whose stage settings differ from its profile. A service that dies
 mid-request gives `ServiceLost`, one line that says what to do.
 
-The socket trusts nobody but its own user (DESIGN.md §6, the threat model): it lives in the
+The socket trusts nobody but its own user (DESIGN.md §6a, the threat model): it lives in the
 private runtime folder (rig.devices.ownership) with mode 0600, the owner refuses a connection
 whose peer (SO_PEERCRED) is another user, and the client refuses an owner that is another
 user's. Every request is validated before it runs: a line is at most `REQUEST_MAX_BYTES`, the
@@ -56,7 +56,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from zcam.config.base import Finite, Seconds, Text
-from zcam.config.errors import InputError
+from zcam.config.errors import InputError, printable
 from zcam.config.stage import StageSettings
 from zcam.rig import errors
 from zcam.rig.devices.ownership import Holder, PortLock, command_line, holder
@@ -75,7 +75,7 @@ STOP_REPLY_WAIT_S = 5.0
 _ACCEPT_POLL_S = 0.2
 REQUEST_MAX_BYTES = 1 << 16
 """The longest request line the owner reads (a request is a few hundred bytes); a longer one
-is refused and its connection closed."""
+is refused as soon as it passes this, and read past, a cap at a time, never buffered."""
 REPLY_MAX_BYTES = 1 << 22
 """The longest reply line a client reads (a `hello` carries the stage settings)."""
 _REFUSAL_DRAIN_S = 1.0
@@ -429,9 +429,9 @@ class OwnedStage:
             _send(conn, {"ok": False, "error": {"type": "PermissionError", "detail": detail}})
             conn.shutdown(socket.SHUT_WR)
             conn.settimeout(_REFUSAL_DRAIN_S)
-            conn.recv(
-                REQUEST_MAX_BYTES
-            )  # what it sent meanwhile, unread (a reset would hide the reply)
+            # Read what it sent meanwhile: closing on unread bytes resets the connection,
+            # which would hide the refusal from it.
+            conn.recv(REQUEST_MAX_BYTES)
 
     def _handle(self, conn: socket.socket) -> None:
         session = _Session(self._generation)
@@ -474,13 +474,13 @@ class OwnedStage:
             if op == "hello":
                 result: Any = self._hello()
             elif op == "stop":
-                self.on_request(f"stop (from {requester})")
+                self.on_request(printable(f"stop (from {requester})"))
                 result = self.remote_stop(requester, session)
             elif not self.service or op not in SERVICE_OPS:
                 owner = holder(self.driver.port)
                 raise PortBusy(self.driver.port, owner.describe() if owner else "this process")
             else:
-                self.on_request(" ".join([op, *map(str, args), f"(from {requester})"]))
+                self.on_request(printable(" ".join([op, *map(str, args), f"(from {requester})"])))
                 result = self._service_op(session, op, args)
         except Exception as exc:
             return {"ok": False, "error": _error_reply(exc), "state": self._state()}

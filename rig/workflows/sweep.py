@@ -23,7 +23,7 @@ Where the tasks run:
   the operator's eigenpairs are built once per geometry, not once per task.
 - without dask, in this process, one task after another (with a warning that says so).
 
-The local cluster is reachable by this user only (DESIGN.md §6, the threat model): its
+The local cluster is reachable by this user only (DESIGN.md §6a, the threat model): its
 scheduler, nannies and workers listen on 127.0.0.1 over TLS with mutual authentication, with a
 certificate and key made for this sweep and held in memory (`distributed.security.Security
 .temporary()`, which needs `cryptography`, part of the `dask` extra), so another local user's
@@ -433,7 +433,8 @@ def local_cluster(distributed: Any, workers: int) -> Any:
         "distributed.nanny.pre-spawn-environ": environ,
         "distributed.scheduler.allowed-failures": TASK_RETRIES,
     }
-    for tries_left in range(CLUSTER_START_TRIES - 1, -1, -1):
+    attempt = 1
+    while True:
         try:
             with dask.config.set(config):
                 return distributed.LocalCluster(
@@ -447,7 +448,7 @@ def local_cluster(distributed: Any, workers: int) -> Any:
                     preload=[PRELOAD],
                 )
         except (RuntimeError, OSError) as error:
-            if not tries_left:
+            if attempt == CLUSTER_START_TRIES:
                 raise RigError(
                     "dask LocalCluster",
                     "start",
@@ -455,7 +456,7 @@ def local_cluster(distributed: Any, workers: int) -> Any:
                     f"({error}); run the sweep again (--resume keeps its finished volumes)",
                 ) from None
             log.warning("the local dask cluster failed to start (%s); starting it again", error)
-    raise AssertionError("unreachable")
+            attempt += 1
 
 
 def _lost_task(label: tuple[str, str], why: str) -> RigError:
