@@ -33,7 +33,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
+import stat
 import threading
 import time
 from collections.abc import Callable
@@ -89,6 +91,21 @@ def is_recorded(source: int | str, backend: str) -> bool:
     """Whether the source is recorded (a file pattern, or a regular file such as a video), so
     that each read is the next recorded frame and none arrives by itself (`Camera.live`)."""
     return is_file_pattern(source, backend) or (isinstance(source, str) and Path(source).is_file())
+
+
+def refuse_blocking_source(source: int | str, name: str) -> None:
+    """Refuse a source path that is a FIFO or a socket: OpenCV's open of one blocks in C, where
+    neither a timeout nor Ctrl-C reaches it. Devices (/dev/video0), files and URLs pass."""
+    if not isinstance(source, str) or "://" in source:
+        return
+    try:
+        mode = os.stat(source).st_mode
+    except (OSError, ValueError):
+        return
+    if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+        raise CameraError(
+            name, "open", detail=f"source {source!r} is a FIFO or socket, not a camera or file"
+        )
 
 
 class FileSequence:
@@ -240,6 +257,7 @@ class OpenCVCameraDriver(CameraBase):
     def _do_open(self) -> FrameFormat:
         """Open the source, apply raw mode, exposure mode and gain, read the first frame."""
         settings = self.settings
+        refuse_blocking_source(settings.source, self.name)
         capture: Any = (
             FileSequence(str(settings.source))
             if is_file_pattern(settings.source, settings.backend)

@@ -59,14 +59,12 @@ its lock was stopped without being able to say so (killed, or its last record wr
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
 import math
 import os
 import queue
-import secrets
 import shutil
 import threading
 import time
@@ -90,6 +88,7 @@ from zcam.rig.errors import DamagedRun, InvalidFrame, StorageError
 from zcam.rig.plan import CheckedPlan, Event
 from zcam.rig.storage.folder import LOCK_NAME, Folder, lock_held, refuse_links
 from zcam.rig.storage.limits import check_claim
+from zcam.rig.storage.outputs import remove_stale_staging, staging_name
 
 log = logging.getLogger(__name__)
 
@@ -102,9 +101,6 @@ RECORD_NAME = "run.json"
 JOURNAL_NAME = "journal.jsonl"
 TRUTH_NAME = "truth.json"
 ARRAY_NAMES = {"frame": "frames.zarr", "dark": "darks.zarr"}
-STAGING_MARK = ".new-"
-STALE_STAGING_S = 60.0
-"""A staging folder this old, whose lock nobody holds, was left by a kill and is removed."""
 LEFTOVER_MEMBERS = frozenset({*ARRAY_NAMES.values(), LOCK_NAME, f".{RECORD_NAME}.tmp"})
 """What a folder left by a start killed before its run.json may hold (see `leftover_folder`)."""
 _HEX_DIGITS = frozenset("0123456789abcdef")
@@ -348,6 +344,30 @@ def _read_json_member(folder: Folder, name: str, what: str) -> Any:
         if isinstance(exc, InputError):
             raise
         raise InputError(f"{path}: cannot read the {what} ({exc})") from None
+
+
+def check_truth(run_dir: Path) -> None:
+    """Refuse a run whose truth.json (the simulated rig's, when there is one) is not what the
+    simulator writes: an object of schema 1 or 2 whose values are finite numbers or lists of
+    them."""
+    path = Path(run_dir) / TRUTH_NAME
+    with Folder(run_dir) as folder:
+        if not folder.exists((TRUTH_NAME,)):
+            return
+        truth = _read_json_member(folder, TRUTH_NAME, "simulator's truth")
+    _expect(truth, isinstance(truth, dict), str(path), "the simulator's truth (a JSON object)")
+    schema = truth.get("schema")
+    _expect(schema, schema in (1, 2) and type(schema) is int, f"{path}: schema", "1 or 2")
+    for key in ("gap_at_stage_zero_mm", "gap_per_stage_mm"):
+        _expect(truth.get(key), key in truth, f"{path}: {key}", "a number (mm)")
+    for key, value in truth.items():
+        values = value if isinstance(value, list) else [value]
+        _expect(
+            value,
+            all(_is_finite_number(v) for v in values),
+            f"{path}: {key}",
+            "a finite number or a list of them",
+        )
 
 
 def read_record(run_dir: Path) -> dict[str, Any]:
@@ -704,6 +724,7 @@ def open_run(path: str | Path) -> Run:
     record = read_record(run_dir)
     refuse_links(run_dir)
     profile = validate_profile(record["profile"], source=f"{run_dir / RECORD_NAME}: profile")
+    check_truth(run_dir)
     entries, torn = _read_run_journal(run_dir, record)
     by_slot = latest_by_slot(entries)
     order = sorted(by_slot, key=lambda slot: (slot[0] != "frame", slot[1]))
@@ -773,7 +794,8 @@ def check_new_run_folder(path: Path) -> None:
         raise InputError(f"{path}: parent folder {parent} does not exist")
     if not parent.is_dir():
         raise InputError(f"{path}: {parent} is not a folder")
-    probe = parent / f".{path.name}{STAGING_MARK}probe-{secrets.token_hex(4)}"
+    remove_stale_staging(path, keep=lock_held)
+    probe = parent / staging_name(path, "probe")
     try:
         os.mkdir(probe)
         os.rmdir(probe)
@@ -783,24 +805,10 @@ def check_new_run_folder(path: Path) -> None:
         ) from None
 
 
-def _remove_stale_staging(path: Path) -> None:
-    """Remove staging folders of `path` left by killed starts (old, and not locked)."""
-    parent = path.absolute().parent
-    prefix = f".{path.name}{STAGING_MARK}"
-    with contextlib.suppress(OSError):
-        for candidate in parent.iterdir():
-            if not candidate.name.startswith(prefix) or candidate.is_symlink():
-                continue
-            age_s = time.time() - candidate.lstat().st_mtime
-            if candidate.is_dir() and age_s > STALE_STAGING_S and not lock_held(candidate):
-                log.info("removing %s, left by a start that was killed", candidate)
-                shutil.rmtree(candidate, ignore_errors=True)
-
-
 def _make_staging(path: Path) -> Path:
     parent = path.absolute().parent
     while True:
-        staging = parent / f".{path.name}{STAGING_MARK}{secrets.token_hex(4)}"
+        staging = parent / staging_name(path)
         try:
             os.mkdir(staging)
         except FileExistsError:
@@ -865,7 +873,7 @@ class RunWriter:
                 f"{run_dir}: already exists; choose a new {option('out')} or add "
                 f"{setting('resume')}"
             )
-        _remove_stale_staging(run_dir)
+        remove_stale_staging(run_dir, keep=lock_held)
         staging = _make_staging(run_dir)
         folder = Folder(staging)
         try:
