@@ -65,8 +65,21 @@ class ProfileError(InputError):
 
 
 class Profile(Settings):
-    """Every settings block of one rig. `[stage]` and `[camera]` are validated by the model
-    their `kind` names in the stage and camera registries (config.registry)."""
+    """Every settings block of one rig, validated: a frozen pydantic model.
+
+    Get one with `zcam.load_profile(name_or_path)` (a bundled profile such as ``"sim"``, or a
+    TOML file; every problem is one line of a `ProfileError`), or from a run: `Run.profile`
+    is the profile it was acquired with. `zcam config show NAME` prints one with its defaults.
+
+    Blocks: `mask` (pattern, cell pitch), `sensor` (pixel pitch, shape, bit depth), `geometry`
+    (the nominal gap at stage zero and gap per stage mm), `plan` (gap range, positions, spacing,
+    darks), `stage` (controller kind, port, soft limits, homing), `camera`, `sim` (the
+    simulated rig's scene, noise and imperfections; None on a bench) and `recon` (defaults of
+    `zcam.reconstruct`: depth range, solver, λ, iterations, binning, scene field).
+    `[stage]` and `[camera]` are validated by the model their `kind` names in the stage and
+    camera registries (config.registry). `model_dump(mode="json")` is the form a run record keeps; `model_copy(update=...)` changes a
+    block (validated again by `validate_profile`).
+    """
 
     description: Text = ""
     mask: MaskSettings = MSequenceMask()
@@ -86,6 +99,14 @@ class Profile(Settings):
     @model_validator(mode="after")
     def _sensor_stays_behind_the_mask(self) -> Profile:
         check_homing_geometry(self.stage, self.geometry, self.plan)
+        if self.sim is not None:
+            error_mm, safe_mm = self.sim.truth.gap_error_mm, self.geometry.min_safe_gap_mm
+            if not error_mm < safe_mm:
+                raise ValueError(
+                    f"sim.truth.gap_error_mm: expected less than geometry.min_safe_gap_mm "
+                    f"({safe_mm} mm), the margin the soft limits keep from the mask, got "
+                    f"{error_mm} mm: the simulated sensor could reach the mask"
+                )
         return self
 
     @model_validator(mode="after")

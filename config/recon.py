@@ -12,8 +12,10 @@ default is 3e-4.
 relative over an iteration (recon.solvers), 0 to always run the budget. `bin` averages n × n
 pixels into one and `roi` = [x, y, width, height] (pixels of the full frame) crops to a region
 of interest first; the model then uses the binned pitch (recon.resample.SensorWindow).
-`scene_margin` widens the scene beyond the measurement laterally: voxels per side, or "auto" to
-hold every point whose shadow falls on the sensor at some gap (recon.reconstruct states the
+`scene_margin` widens the scene beyond the measurement laterally: voxels per side, "auto" (the
+default) for the field the measurement constrains well (every point whose shadow covers the
+measurement's centre at every gap), or "full" for every point whose shadow falls on the sensor
+at some gap, at several times the cost (recon.reconstruct and DESIGN.md §3 give the rule and the
 cost).
 """
 
@@ -23,7 +25,14 @@ from typing import Literal
 
 from pydantic import model_validator
 
-from zcam.config.base import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Settings
+from zcam.config.base import (
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    PositiveLength,
+    Settings,
+)
 
 DEFAULT_LAMBDA_REL = {"fista": 0.003, "tikhonov": 0.003, "tv": 0.0003}
 DEFAULT_TOL = 0.0
@@ -32,15 +41,15 @@ DEFAULT_TOL = 0.0
 class ReconSettings(Settings):
     """How to turn a stack into a volume."""
 
-    depth_near_mm: PositiveFloat = 5.0
-    depth_far_mm: PositiveFloat = 10.0
+    depth_near_mm: PositiveLength = 5.0
+    depth_far_mm: PositiveLength = 10.0
     solver: Literal["tikhonov", "fista", "tv"] = "fista"
     lambda_rel: PositiveFloat | None = None
     iterations: PositiveInt = 50
     tol: NonNegativeFloat = DEFAULT_TOL
     bin: PositiveInt = 1
     roi: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = None
-    scene_margin: Literal["auto"] | NonNegativeInt = "auto"
+    scene_margin: Literal["auto", "full"] | NonNegativeInt = "auto"
 
     def lambda_for(self, solver: str | None = None) -> float:
         """The profile's `lambda_rel`, or the default of `solver` (the profile's solver if None)."""

@@ -1,19 +1,28 @@
 """Reconstruction outputs on disk: a Zarr volume store, projection images and a summary.
 
     OUT/
-      volume.zarr/          Zarr v3 group that napari and dask open directly
+      volume.zarr/          an OME-Zarr 0.5 image (a Zarr v3 group): napari and dask open it
         model               (z̃, ỹ, x̃) float32: mass of t″ per voxel of the scene grid
         cartesian           (z, y, x) float32: density t on a Cartesian grid in mm
       projections.png       maximum-intensity projections (xy, xz, yz) of `cartesian`, mm axes
       slices.png            orthogonal slices through the brightest voxel and a depth gallery
       summary.json          solver, iterations, objective history, timings, grids
 
-Each array's attributes give its axes with names, units, offsets and pitches (`axes`), and the
-group carries OME-NGFF 0.5 `multiscales` metadata (scale and translation per axis), so viewers
-place the Cartesian volume in millimetres. The folder is written under a temporary name and
-renamed when complete, so a failure never leaves a half-written OUT; an existing OUT is refused,
-or with `overwrite` replaced only once the new one is complete (`rig.storage.outputs`), so a
-failure or an interrupt mid-way leaves the old volume as it was.
+Each array's attributes give its axes with names, units, offsets and pitches (`axes`), and its
+dimension names are those axes' names; the group is an OME-Zarr 0.5 image whose one dataset is
+`cartesian` (axes z, y, x of type space in millimetres, scale and translation per axis), so NGFF
+readers (napari-ome-zarr; ome-zarr-models validates it) place the volume in millimetres. The
+folder is written under a temporary name and renamed when complete, so a failure never leaves a
+half-written OUT; an existing OUT is refused, or with `overwrite` replaced only once the new one
+is complete (`rig.storage.outputs`), so a failure or an interrupt mid-way leaves the old volume
+as it was.
+
+summary.json names the run and the calibration it came from (`run`, `calibration`) relative to
+the volume folder itself (schema version 2), so the folder and its inputs can move together and
+be read from any working folder; `open_volume` makes them absolute again against the folder. An
+absolute path is kept; a relative one not found beside the folder (a version 1 file, written
+relative to the working folder of the time) is kept as written. In memory (`summary`) they are
+absolute.
 
 `Reconstruction` is what such a folder holds, in memory: `Reconstruction.write(OUT)` writes one
 and `open_volume(OUT)` reads one back.
@@ -22,6 +31,7 @@ and `open_volume(OUT)` reads one back.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +46,32 @@ from zcam.recon.grids import Axis, SceneGrid
 from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
 from zcam.rig.storage.volume_figures import AxesMm, write_projections, write_slices
 
-SUMMARY_SCHEMA_VERSION = 1
+SUMMARY_SCHEMA_VERSION = 2
+"""2: `run` and `calibration` relative to the volume folder; 1: relative to the working folder."""
+SUMMARY_PATH_KEYS = ("run", "calibration")
+
+
+def _relative_paths(summary: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """`summary` with its input paths relative to `folder` (see the module docstring)."""
+    return {
+        key: os.path.relpath(os.path.abspath(value), os.path.abspath(folder))
+        if key in SUMMARY_PATH_KEYS and isinstance(value, str)
+        else value
+        for key, value in summary.items()
+    }
+
+
+def _absolute_paths(summary: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """`summary` with its input paths absolute again (see the module docstring)."""
+    out = dict(summary)
+    for key in SUMMARY_PATH_KEYS:
+        value = out.get(key)
+        if not isinstance(value, str) or not value or Path(value).is_absolute():
+            continue
+        beside = folder / value
+        if beside.exists() or not Path(value).exists():
+            out[key] = os.path.abspath(beside)
+    return out
 
 
 def _axis_entry(name: str, unit: str, values: np.ndarray) -> dict[str, Any]:
@@ -98,6 +133,8 @@ class Reconstruction:
     `volume` is the density t on (z, y, x) axes `axes_mm` (mm; zero outside the frustum the
     stack sees); `model_volume` is the mass of t″ per voxel of `scene_grid` (z̃, ỹ, x̃), what
     the solver returns; `summary` holds the solver, λ, iterations, objective history, timings.
+    `truth_mm` (K, 3) as (x, y, z) in mm: the scene's true points where they are known (a
+    simulated run), marked in the figures and kept in summary.json's `truth_mm`.
     """
 
     volume: np.ndarray
@@ -105,6 +142,7 @@ class Reconstruction:
     model_volume: np.ndarray
     scene_grid: SceneGrid
     summary: dict[str, Any] = field(default_factory=dict)
+    truth_mm: np.ndarray | None = None
 
     def write(
         self,
@@ -117,9 +155,11 @@ class Reconstruction:
         """Write the volume folder (see the module docstring); refuse an existing one unless
         `overwrite`, which replaces it once the new one is complete.
 
-        `truth_mm` (K, 3) as (x, y, z) in mm marks known points in the figures; `vmax` puts
-        several volumes' figures on one intensity scale.
+        `truth_mm` (K, 3) as (x, y, z) in mm marks known points in the figures (default: the
+        reconstruction's own `truth_mm`); `vmax` puts several volumes' figures on one intensity
+        scale.
         """
+        truth = self.truth_mm if truth_mm is None else truth_mm
         write_volume_folder(
             Path(folder),
             model_volume=self.model_volume,
@@ -127,7 +167,7 @@ class Reconstruction:
             cartesian=self.volume,
             axes_mm=self.axes_mm,
             summary={**self.summary, "out": str(folder)},
-            truth_mm=None if truth_mm is None else np.asarray(truth_mm, dtype=np.float64),
+            truth_mm=None if truth is None else np.asarray(truth, dtype=np.float64),
             vmax=vmax,
             overwrite=overwrite,
         )
@@ -178,12 +218,14 @@ def open_volume(folder: str | Path) -> Reconstruction:
         raise InputError(f"{folder}: not a readable volume folder (model, cartesian: not arrays)")
     grid = SceneGrid(*(Axis(a["offset"], a["pitch"], a["count"]) for a in _axis_records(model)))
     axes = _axis_records(cartesian)
+    truth = summary.get("truth_mm")
     return Reconstruction(
         volume=np.asarray(cartesian[...]),
         axes_mm=(_axis_values(axes[0]), _axis_values(axes[1]), _axis_values(axes[2])),
         model_volume=np.asarray(model[...]),
         scene_grid=grid,
-        summary=summary,
+        summary=_absolute_paths(summary, folder),
+        truth_mm=None if truth is None else np.asarray(truth, dtype=np.float64).reshape(-1, 3),
     )
 
 
@@ -216,7 +258,11 @@ def write_volume_folder(
             ("cartesian", cartesian, cartesian_records),
         ):
             array = group.create_array(
-                name, shape=data.shape, dtype=np.float32, chunks=(1, *data.shape[1:])
+                name,
+                shape=data.shape,
+                dtype=np.float32,
+                chunks=(1, *data.shape[1:]),
+                dimension_names=[record["name"] for record in records],
             )
             array[...] = data.astype(np.float32, copy=False)
             array.attrs["axes"] = records
@@ -226,7 +272,8 @@ def write_volume_folder(
         payload = {
             "schema": "zcam.reconstruction",
             "schema_version": SUMMARY_SCHEMA_VERSION,
-            **summary,
+            **_relative_paths(summary, out),
+            **({} if truth_mm is None else {"truth_mm": truth_mm.tolist()}),
         }
         (staging / "summary.json").write_text(
             json.dumps(payload, indent=2, default=_jsonable) + "\n"

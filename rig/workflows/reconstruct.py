@@ -61,6 +61,8 @@ from zcam.config.base import (
 )
 from zcam.config.errors import InputError
 from zcam.config.names import option, setting
+from zcam.config.profile import Profile
+from zcam.config.sim import PointsScene, SpheresScene
 from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
 from zcam.recon.masks import Mask, mask_from_settings
@@ -224,8 +226,8 @@ class ReconstructOptions(Arguments):
     roi_px: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = Field(
         None, description="(x, y, width, height) in whole pixels"
     )
-    scene_margin: Literal["auto"] | NonNegativeInt | None = Field(
-        None, description="'auto' or a whole number of voxels ≥ 0"
+    scene_margin: Literal["auto", "full"] | NonNegativeInt | None = Field(
+        None, description="'auto', 'full' or a whole number of voxels ≥ 0"
     )
     allow_damaged: Bool = False
 
@@ -546,10 +548,12 @@ def reconstruct(
         (x, y, width, height): the region of interest in pixels of the full frame, before
         binning. Default: ``recon.roi``, else the whole frame.
     scene_margin
-        Voxels the scene extends beyond the measurement on each side laterally, or ``"auto"``:
-        enough to hold every point whose shadow falls on the sensor at some gap (at the
-        paper's size 200 a side, 15× the scene voxels and about 5× the time per iteration).
-        Default: ``recon.scene_margin``.
+        Voxels the scene extends beyond the measurement on each side laterally, or a field:
+        ``"auto"``, the field the measurement constrains well (every point whose shadow covers
+        the measurement's centre at every gap; at the paper's size 45 and 15 voxels a side,
+        about 1.35× the time per iteration of 0), or ``"full"``, every point whose shadow
+        falls on the sensor at some gap (200 a side there, 15× the scene voxels and about 6×
+        the time per iteration). Default: ``recon.scene_margin`` (``"auto"``).
     progress
         Show the solver's progress bar on stderr, whether or not it is a terminal (in a
         notebook too).
@@ -649,8 +653,8 @@ def execute(
     cartesian, axes_mm = cartesian_volume(result.volume, scene)
     summary = {
         "title": f"{run.path.name}: {setup.solver}, λ_rel {setup.lambda_rel:g}, {setup.model} model",
-        "run": str(run.path),
-        "calibration": str(setup.calibration_path) if setup.calibration_path else None,
+        "run": os.path.abspath(run.path),
+        "calibration": os.path.abspath(setup.calibration_path) if setup.calibration_path else None,
         "solver": setup.solver,
         "lambda_rel": setup.lambda_rel,
         "lambda_abs": result.lambda_abs,
@@ -683,7 +687,21 @@ def execute(
         model_volume=result.volume,
         scene_grid=scene,
         summary=summary,
+        truth_mm=simulated_truth_mm(run.profile),
     )
+
+
+def simulated_truth_mm(profile: Profile) -> np.ndarray | None:
+    """The (x, y, z) mm centres of the profile's simulated points or balls when its frames are
+    renders of them (the virtual camera), else None: what the figures mark as the truth."""
+    scene = profile.sim.scene if profile.sim is not None else None
+    if profile.camera.kind != "sim":
+        return None
+    if isinstance(scene, SpheresScene):
+        return np.asarray(scene.centres_mm, dtype=np.float64).reshape(-1, 3)
+    if isinstance(scene, PointsScene):
+        return np.asarray(scene.positions_mm, dtype=np.float64).reshape(-1, 3)
+    return None
 
 
 CARTESIAN_CHUNK_PLANES = 8
