@@ -45,7 +45,7 @@ def test_issue_example_line_for_reversed_soft_limits():
         ('[stage]\nkind = "grbl"\nprot = "/dev/x"\n', "rig.toml: stage.prot: unknown key"),
         (
             '[stage]\nkind = "grbll"\n',
-            "rig.toml: stage.kind: expected one of 'grbl', 'zaber', got 'grbll'",
+            "rig.toml: stage.kind: expected one of 'grbl', 'micromanager', 'zaber', got 'grbll'",
         ),
         (
             "[plan]\ngap_near_mm = 10\ngap_far_mm = 5\n",
@@ -156,6 +156,14 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     },
     "ZaberStage": {"home_position_mm": 0.0},
     "StageBlock": {"home_position_mm": 12.0},
+    "MicroManagerStage": {
+        "config_file": "/mm/rig.cfg",
+        "micromanager_path": "/mm",
+        "device": "Z",
+        "soft_limits_mm": [0.5, 9.0],
+        "home_direction": "negative",
+        "home_position_mm": 0.0,
+    },
     "SerialStageBlock": {"home_position_mm": 12.0},
     "ReconSettings": {"lambda_rel": 0.01, "roi": [0, 0, 64, 48]},
     "PlanSettings": {"spacing": "explicit", "gaps_mm": [5.0, 6.0]},

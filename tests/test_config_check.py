@@ -185,7 +185,7 @@ def test_a_folder_or_a_huge_file_is_not_read_as_a_profile(capsys, tmp_path):
         ("mask = []\n", "mask: expected a table of keys"),
         (
             '[stage]\nport = "/dev/ttyUSB0"\n',
-            "stage.kind: missing; expected one of 'grbl', 'zaber'",
+            "stage.kind: missing; expected one of 'grbl', 'micromanager', 'zaber'",
         ),
         ("[mask]\npitch_mm = 0.03\n", "mask.kind: missing; expected one of 'pinhole'"),
         (GRBL.replace("[4.0, 11.0]", "[4.0]"), "stage.soft_limits_mm: expected at least 2 items"),

@@ -281,10 +281,11 @@ def test_an_unknown_stage_kind_is_refused_listing_the_registered_ones() -> None:
     with pytest.raises(ProfileError) as caught:
         validate_profile({"stage": {"kind": "marlin"}}, source="rig.toml")
     assert caught.value.lines == [
-        "rig.toml: stage.kind: expected one of 'grbl', 'loopback', 'zaber', got 'marlin'"
+        "rig.toml: stage.kind: expected one of 'grbl', 'loopback', 'micromanager', 'zaber', got "
+        "'marlin'"
     ]
     STAGE_BACKENDS.unregister(STAGE.kind)
-    with pytest.raises(ProfileError, match="expected one of 'grbl', 'zaber', got 'loopback'"):
+    with pytest.raises(ProfileError, match="expected one of 'grbl', 'micromanager', 'zaber', got"):
         validate_profile(_profile_data())
 
 

@@ -99,7 +99,8 @@ def test_selftest_names_the_rule_that_a_faulty_emulator_breaks(
         for line in failed
     ), captured.out
     assert "pass  stage soft_limits" in captured.out and "pass  stage homing" in captured.out
-    err = captured.err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("zcam: selftest: ") and "stage moves" in err[0]
+    err = captured.err.strip().splitlines()  # the driver's warnings, then the summary
+    assert all(line.startswith("zcam: ") for line in err), err
+    assert err[-1].startswith("zcam: selftest: ") and "stage moves" in err[-1]
     spans = _spans()
     assert spans and all(_inside(span, "sim") for span in spans), spans
