@@ -17,10 +17,10 @@ Connecting first asks the controller what state it is in (it may have been left 
 feed hold or in an alarm by an earlier session) and says so in one line; `stop` works from every
 state; where the stage's backend offers them, `resume` ends a feed hold (GRBL `~`) and `unlock`
 clears an alarm lock without homing (GRBL `$X`: the position is then unverified); a backend
-without one refuses it (exit 2) naming the kinds that have it. `move` takes a stage reading in mm, or a gap with
-`--gap` (mapped through the profile's geometry), after homing with `--home`; it gets the same
-soft-limit check as a plan, before the port is even opened, so a refused move sends nothing and
-exits 2. An unhomed stage refuses `move` (and `zcam acquire`) with exit 1, naming `--home` and
+without one refuses it (exit 2) naming the kinds that have it. `move` takes a stage reading in
+mm, or a gap with `--gap` (mapped through the profile's geometry), after homing with `--home`;
+it gets the same soft-limit check as a plan, before the port is even opened, so a refused move
+sends nothing and exits 2. An unhomed stage refuses `move` (and `zcam acquire`) with exit 1, naming `--home` and
 what keeps a homing between commands on that rig (`serve` for GRBL; an emulated stage, `port =
 "sim"`, starts a fresh emulator that powers up unhomed for every command, so it needs `--home`
 every time). Every report names the reading's `reference` (homed since the controller's last
