@@ -47,10 +47,10 @@ from selenium.webdriver.support.ui import WebDriverWait
 
 from zcam.config.profile import load_profile
 from zcam.rig.devices import ownership
-from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.live.analysis import frame_stats, point_source, preview
 from zcam.rig.live.feed import LiveFrame
 from zcam.rig.storage.runs import open_run, read_journal
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.grbl import GrblEmulator
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

@@ -31,12 +31,12 @@ import pytest
 from zcam.config.stage import GrblStage
 from zcam.rig.devices import ownership
 from zcam.rig.devices import service as service_module
-from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.grbl import GrblStageDriver
 from zcam.rig.devices.ownership import Holder
 from zcam.rig.devices.service import OwnedStage, ServiceStage
 from zcam.rig.errors import StageError
 from zcam.rig.workflows import sweep
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.grbl import GrblEmulator
 
 SECOND_USER = "zcam-second"
