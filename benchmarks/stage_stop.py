@@ -109,7 +109,9 @@ def _home(emulator: GrblEmulator) -> None:
 
 
 def _moving(emulator: GrblEmulator, profile: Path) -> subprocess.Popen[str]:
-    mover = _zcam("stage", str(profile), "move", "2.0")
+    mover = _zcam(
+        "stage", str(profile), "move", "2.0", "--home"
+    )  # no connection trusts an earlier homing
     while emulator.state() != "Run":
         time.sleep(0.005)
     time.sleep(0.3)  # at speed
