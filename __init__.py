@@ -13,7 +13,8 @@ The whole pipeline from Python, on the bundled simulated rig (`stage.port = "sim
 The API (each function's docstring has its Parameters section):
 
 - `open_run(path) -> Run`: a run folder (frames, journal, record), as acquired or imported.
-- `acquire(profile, out, *, resume, home, progress) -> Run`: acquire a profile's z-stack.
+- `acquire(profile, out, *, resume, home, progress, sinks) -> Run`: acquire a profile's z-stack;
+  each `FrameSink` in `sinks` sees every frame as it is taken, once it is on disk.
 - `import_stack(source, out, …) -> Run`: a stack taken with other software, as a run.
 - `calibrate(run_or_runs, *, source_depth_mm, …) -> Calibration`: per-position gaps, scale
   and drift from point-source runs; `Calibration.read(path)` / `.write(path)`.
@@ -25,8 +26,9 @@ The API (each function's docstring has its Parameters section):
 - `analyze(masks, …)`: the 3D MTF and resolution analysis of masks (paper §4).
 - `load_profile(name_or_path) -> Profile`: a validated rig profile.
 
-Errors: `InputError` (invalid input: a profile, an argument, a file) and `RigError` (a device
-or a run that failed; `AcquisitionStopped` keeps its frames and can be resumed).
+Errors derive from `ZcamError`: `InputError` (invalid input: a profile, an argument, a file),
+`RigError` (a device or a run that failed; `AcquisitionStopped` keeps its frames and can be
+resumed) and `CalibrationError` (data that admit no physical fit).
 Conventions (units, axes, the model) are in docs/DESIGN.md.
 """
 
@@ -49,7 +51,10 @@ _EXPORTS = {
     "analyze": "zcam.recon.analysis",
     "load_profile": "zcam.config.profile",
     "Profile": "zcam.config.profile",
+    "ZcamError": "zcam.config.errors",
     "InputError": "zcam.config.errors",
+    "CalibrationError": "zcam.calib.errors",
+    "FrameSink": "zcam.rig.engine",
     "RigError": "zcam.rig.errors",
     "AcquisitionStopped": "zcam.rig.errors",
 }
@@ -59,11 +64,14 @@ _EXPORTS = {
 __all__ = [
     "AcquisitionStopped",
     "Calibration",
+    "CalibrationError",
+    "FrameSink",
     "InputError",
     "Profile",
     "Reconstruction",
     "RigError",
     "Run",
+    "ZcamError",
     "acquire",
     "analyze",
     "calibrate",
@@ -76,10 +84,12 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
+    from zcam.calib.errors import CalibrationError
     from zcam.calib.record import Calibration
-    from zcam.config.errors import InputError
+    from zcam.config.errors import InputError, ZcamError
     from zcam.config.profile import Profile, load_profile
     from zcam.recon.analysis import analyze
+    from zcam.rig.engine import FrameSink
     from zcam.rig.errors import AcquisitionStopped, RigError
     from zcam.rig.storage.runs import Run, open_run
     from zcam.rig.storage.volumes import Reconstruction, open_volume

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
+from zcam.calib.errors import CalibrationError
 from zcam.config.errors import InputError
 
 HUBER_K = 1.5
@@ -188,7 +189,7 @@ def fit_scale_two_depths(
     z1, gap0, gain = solution.x
     sigma_z1, sigma_gap0, sigma_gain = _standard_errors(solution.jac, solution.fun)
     if not (z1 > 0 and z1 + separation > 0):
-        raise InputError(
+        raise CalibrationError(
             f"source depths: the two-depth fit gave a non-physical depth ({z1:.4g} mm); check "
             "that the two stacks were taken at the depths given"
         )

@@ -30,6 +30,7 @@ import numpy as np
 import scipy.fft
 import scipy.sparse
 
+from zcam.calib.errors import CalibrationError
 from zcam.config.errors import InputError
 from zcam.recon.masks import Mask
 
@@ -281,7 +282,10 @@ class DiffractionTemplates:
         """Template for the gap that `scale` implies at this source depth."""
         gap_mm = self.source_depth_mm * (scale - 1.0)
         if not gap_mm > 0:
-            raise InputError(f"scale: expected > 1 for a source at finite depth, got {scale}")
+            raise CalibrationError(
+                f"scale: a registered scale of {scale} implies a gap of {gap_mm:.4g} mm, at or "
+                "behind the mask (a point source at finite depth scales the mask by more than 1)"
+            )
         distance = gap_mm * self.source_depth_mm / (self.source_depth_mm + gap_mm)
         if self._last is not None and abs(self._last[0] / distance - 1) < self.relative_tolerance:
             return self._last[1]

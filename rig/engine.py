@@ -5,8 +5,8 @@
 For each event the engine moves the stage to the event's approach position, then to its target
 with the settle time (`Stage.move_to` returns after completion and read-back), drops the camera's
 stale frames (a live camera's: a recorded source has none, rig.devices.camera), captures, and
-hands the frame to a `FrameWriter`, whose thread stores the chunk and then the journal line
-while the engine already moves to the next event. It never recomputes
+emits the frame to its sinks (below; the run writer's journal first) while it already moves
+to the next event. It never recomputes
 geometry: positions come from the events. `RunStatus.n_done` counts frames acquired while the run
 goes on and frames committed (journalled) once it has ended. Each journal line holds the commanded
 position, the read-back, and the stage reading calibration and reconstruction use (`stage_mm`,
@@ -31,8 +31,31 @@ Cancel and pause are requests honoured at event boundaries. SIGINT (when the eng
 main thread) interrupts the current device call at once, except while a frame is being handed to
 the writer. Teardown is a list of guarded steps that always runs (stop the stage unless the run
 completed, wait for the frame writer to commit every frame handed over, restore the SIGINT
-handler, close the progress bar, write the run record); each step is logged, and a failing step never hides the
-error that ended the run. Observers read `Engine.status`, a frozen snapshot, or pass callbacks.
+handler, close the progress bar, write the run record, then tell the sinks the outcome); each
+step is logged, and a failing step never hides the error that ended the run. Observers read
+`Engine.status`, a frozen snapshot, or pass callbacks.
+
+Sinks. The engine sequences the events; what is done with each frame is its sinks' business. The
+run writer is the first sink: a `FrameWriter` thread stores the frame's chunk and then its
+journal line (both fsync'd: the frame is durable), and only then tells the other sinks
+(`FrameSink`s given as `Engine(sinks=…)` or `zcam.acquire(sinks=…)`: a live view, a writer of
+another format, a user's check), in the order given. So no sink sees a frame that a crash could
+lose, and the engine's next move still overlaps the writes. A sink gets every frame of the
+session in plan order, `frame(event, frame, metadata)`: the event (kind, index, gap_mm,
+target), the frame as stored and its journal line (commanded, read-back and stage positions,
+exposure, timestamps, checksum), both read-only; then `finished(status)` once, with the
+engine's final status.
+
+Threads: `frame` is called on the frame writer's thread, for one frame and one sink at a time;
+`finished` on the thread that ran `Engine.run`, after the writer's thread has stopped. So a sink
+needs a lock only for what it shares with a thread of its own (a web server's). It must return
+quickly: while it works, later frames wait for their journal lines, and once the writer's few
+pending frames are full the engine waits too; slow work belongs on a thread of the sink's own.
+A sink that raises stops the run cleanly: no sink hears of a later frame, the frames already
+handed over are still journalled, and the engine ends the run at its next event boundary
+(`FinishReason.SINK_ERROR`, a `SinkError` naming the sink and caused by its exception), the stage
+stopped, the frames kept, the run resumable. A `finished` that raises is logged; the outcome,
+already on disk, stands.
 """
 
 from __future__ import annotations
@@ -44,9 +67,10 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from types import MappingProxyType
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from tqdm import tqdm
@@ -60,10 +84,12 @@ from zcam.rig.errors import (
     CameraTimeout,
     InvalidFrame,
     RigError,
+    SinkError,
     StageError,
     StageRejected,
     StageStopped,
     StageTimeout,
+    StaleFrame,
     StorageError,
 )
 from zcam.rig.plan import Event
@@ -90,11 +116,8 @@ class FinishReason(enum.Enum):
     STAGE_ERROR = "stage error"
     CAMERA_ERROR = "camera error"
     STORAGE_ERROR = "storage error"
+    SINK_ERROR = "sink error"
     ERROR = "error"
-
-
-class StaleFrame(CameraError):
-    """The camera delivered a frame it had delivered before."""
 
 
 RETRYABLE = (StageTimeout, StageRejected, CameraTimeout, StaleFrame, InvalidFrame)
@@ -126,6 +149,25 @@ class Attempt:
 
 
 StatusCallback = Callable[[RunStatus], None]
+
+
+@runtime_checkable
+class FrameSink(Protocol):
+    """Receives every frame of an acquisition session once it is durable, then the session's
+    end (the module docstring's "Sinks": order, metadata, threads, errors)."""
+
+    def frame(self, event: Event, frame: np.ndarray, metadata: Mapping[str, Any]) -> None:
+        """One frame, in plan order: its event, the frame as stored and its journal line
+        (both read-only), on the frame writer's thread."""
+
+    def finished(self, status: RunStatus) -> None:
+        """The session has ended with `status` (the engine's final one); no frame follows."""
+
+
+def sink_name(sink: FrameSink) -> str:
+    """How messages name a sink: its class."""
+    return f"sink {type(sink).__qualname__}"
+
 
 GRBL_READBACK_MM = 0.001
 """GRBL reports MPos in mm to 3 decimals."""
@@ -178,6 +220,7 @@ class Engine:
         retries: int = 2,
         discard_frames: int = 0,
         callbacks: Sequence[StatusCallback] = (),
+        sinks: Sequence[FrameSink] = (),
         progress: bool = False,
         session: str = "start",
         steps: StageSteps = StageSteps(),
@@ -191,6 +234,7 @@ class Engine:
         self.retries = retries
         self.discard_frames = discard_frames
         self.callbacks = list(callbacks)
+        self.sinks = tuple(sinks)
         self.progress = progress
         self.session = session
         self.steps = steps
@@ -204,6 +248,7 @@ class Engine:
         self._previous_handler: Any = None
         self._bar: tqdm | None = None
         self._frames: FrameWriter | None = None
+        self._sink_error: SinkError | None = None
         self._previous: tuple[Event, np.ndarray] | None = None
         self._t0 = 0.0
         self._n_done_session = 0
@@ -253,8 +298,11 @@ class Engine:
                 self._acquire(event)
             if self._frames is not None:
                 self._frames.flush()
+            self._check_sinks()
         except (KeyboardInterrupt, StageStopped) as exc:
             reason, error = FinishReason.INTERRUPTED, exc
+        except SinkError as exc:
+            reason, error = FinishReason.SINK_ERROR, exc
         except StorageError as exc:
             reason, error = FinishReason.STORAGE_ERROR, exc
         except CameraError as exc:
@@ -269,7 +317,7 @@ class Engine:
         self.writer.begin_session(
             self.session, {"stage": self.stage.firmware, "camera": self.camera.name}
         )
-        self._frames = FrameWriter(self.writer)
+        self._frames = FrameWriter(self.writer, committed=self._emit if self.sinks else None)
         if self.progress:
             self._bar = tqdm(
                 total=len(self.events),
@@ -288,10 +336,38 @@ class Engine:
             return
         raise KeyboardInterrupt
 
+    def _emit(self, event: Event, frame: np.ndarray, entry: dict[str, Any]) -> None:
+        """Tell every sink of a frame the writer has committed (on the writer's thread), until
+        one raises: its error ends the run at the next boundary (`_check_sinks`)."""
+        if self._sink_error is not None:
+            return
+        view = frame.view()
+        view.flags.writeable = False
+        metadata = MappingProxyType(entry)
+        for sink in self.sinks:
+            try:
+                sink.frame(event, view, metadata)
+            except Exception as exc:
+                error = SinkError(
+                    sink_name(sink),
+                    f"{event.kind} {event.index}",
+                    detail=f"{exc.__class__.__name__}: {exc}",
+                )
+                error.__cause__ = exc
+                self._sink_error = error
+                log.error("%s", error)
+                return
+
+    def _check_sinks(self) -> None:
+        if self._sink_error is not None:
+            raise self._sink_error
+
     def _boundary(self) -> bool:
-        """Raise a writer error; honour pause and cancel requests; False when the run should stop."""
+        """Raise a writer's or a sink's error; honour pause and cancel requests; False when the
+        run should stop."""
         if self._frames is not None:
             self._frames.check()
+        self._check_sinks()
         if not self._resume.is_set():
             self._update(state=RunState.PAUSED)
             log.info("paused")
@@ -447,7 +523,18 @@ class Engine:
             FinishReason.CANCELLED: RunState.CANCELLED,
         }.get(reason, RunState.FAILED)
         n_done = sum(1 for event in self.events if self.writer.is_done(event))
-        return self._update(state=final, message=message, n_done=n_done)
+        outcome = self._update(state=final, message=message, n_done=n_done)
+        for sink in self.sinks:
+            try:
+                sink.finished(outcome)
+            except Exception as exc:
+                log.error(
+                    "teardown: %s: finished failed: %s: %s",
+                    sink_name(sink),
+                    type(exc).__name__,
+                    exc,
+                )
+        return outcome
 
     def _close_frames(self) -> None:
         """Wait for every frame handed over; an error other than the one that ended the run

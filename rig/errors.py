@@ -1,16 +1,17 @@
 """Typed errors of the rig (DESIGN.md §6), one small hierarchy.
 
-    RigError
+    RigError (a ZcamError, zcam.config.errors)
     ├── StageError: StageTimeout, StageRejected, StageAlarm, StageLimit, StageDisconnected,
     │               StageNotHomed, StageStopped, PortBusy, ServiceLost
-    ├── CameraError: CameraTimeout, InvalidFrame
+    ├── CameraError: CameraTimeout, StaleFrame, InvalidFrame
     ├── StorageError: a run folder could not be written (a full disk, a read-only folder)
+    ├── SinkError: a frame sink of the acquisition raised (rig.engine)
     └── AcquisitionStopped: a run that ended early (its frames are kept)
 
 `InputError` (zcam.config.errors) is the user's mistake in a profile, argument or file;
 `DamagedRun` is one: a run whose frames fail verification (a missing chunk, a checksum
 mismatch, a frame never taken). The `ExitCode` of a failure follows from its type
-(`exit_code`): InputError 2, RigError 1, an interrupt 130 (a `StageStopped`, a stop sent from
+(`exit_code`): InputError 2, RigError (and every other ZcamError) 1, an interrupt 130 (a `StageStopped`, a stop sent from
 another command, ends an action as Ctrl-C does: 130), and anything else is an internal error, 1. `zcam inspect` exits 3 (`ExitCode.PROBLEMS`) when the run it summarises has problems.
 
 Each error names the device, the command and the reply (empty when there was none), and its
@@ -21,10 +22,10 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-from zcam.config.errors import InputError
+from zcam.config.errors import InputError, ZcamError
 
 
-class RigError(RuntimeError):
+class RigError(ZcamError, RuntimeError):
     """A failure of a device on the rig."""
 
     def __init__(self, device: str, command: str, reply: str = "", detail: str = "") -> None:
@@ -100,6 +101,11 @@ class CameraTimeout(CameraError):
     """No frame within the frame timeout."""
 
 
+class StaleFrame(CameraError):
+    """The camera delivered a frame it had delivered before (its frame number, or the engine's
+    frame counter, did not advance)."""
+
+
 class InvalidFrame(CameraError):
     """A frame that cannot be stored as it is: wrong shape or dtype, NaN, or values outside
     the stored dtype's range (which a cast would wrap around)."""
@@ -107,6 +113,11 @@ class InvalidFrame(CameraError):
 
 class StorageError(RigError):
     """Writing a run folder failed (`device` names the file, `detail` the OS error)."""
+
+
+class SinkError(RigError):
+    """A frame sink raised (`device` names the sink, `command` the frame); the run stopped with
+    its frames kept. The sink's own exception is the `__cause__`."""
 
 
 class DamagedRun(InputError):

@@ -6,12 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from zcam.calib.errors import CalibrationError
 from zcam.calib.models import fit_drift, fit_scale, fit_scale_two_depths
 from zcam.calib.preprocess import preprocess_stack
 from zcam.calib.record import ideal_calibration
 from zcam.calib.register import coarse_shift, refine, track
-from zcam.calib.template import Template
+from zcam.calib.template import DiffractionTemplates, Template
+from zcam.config.errors import InputError, ZcamError
 from zcam.recon.masks import mask_from_name
+from zcam.rig.cli import _failure_line
+from zcam.rig.errors import ExitCode, RigError, exit_code
 
 MASK = mask_from_name("mseq-2-5", 0.1)
 
@@ -94,6 +98,33 @@ def test_scale_fits_recover_the_gap_mapping_and_the_depth():
     joint = fit_scale_two_depths((stage, scale, usable), (stage, second, usable), 100.0, 140.0)
     assert joint.source_depth_mm == pytest.approx(depth, rel=1e-9)
     assert joint.gap_at_stage_zero_mm == pytest.approx(d0, rel=1e-6)
+
+
+def test_a_physically_impossible_fit_is_a_calibration_failure_not_bad_input():
+    # Two stacks whose scales only a source behind the mask explains (exact data of z_s = −60
+    # mm, the second 100 mm farther): valid input, an impossible fit, exit 1 and not 2.
+    stage, usable = np.linspace(0.0, 5.0, 8), np.ones(8, bool)
+    first = 1 + (5.0 + stage) / -60.0
+    second = 1 + (5.0 + stage) / 40.0
+    with pytest.raises(CalibrationError, match="non-physical depth") as fit:
+        fit_scale_two_depths((stage, first, usable), (stage, second, usable), 50.0, 150.0)
+    templates = DiffractionTemplates(MASK, 100.0, 5e-4, (40, 40), 0.05)
+    with pytest.raises(CalibrationError, match="at or behind the mask") as template:
+        templates.for_scale(0.97)
+    for error in (fit.value, template.value):
+        assert isinstance(error, ZcamError) and not isinstance(error, InputError | RigError)
+        assert exit_code(error) is ExitCode.FAILURE
+        assert _failure_line(error).startswith("CalibrationError: ")
+
+
+def test_every_error_zcam_raises_on_purpose_has_one_root():
+    import zcam
+
+    assert zcam.ZcamError is ZcamError and zcam.CalibrationError is CalibrationError
+    for kind in (zcam.InputError, zcam.RigError, zcam.AcquisitionStopped, CalibrationError):
+        assert issubclass(kind, zcam.ZcamError)
+    assert issubclass(zcam.InputError, ValueError) and issubclass(zcam.RigError, RuntimeError)
+    assert exit_code(InputError("x")) is ExitCode.INPUT
 
 
 def test_drift_fit_is_robust_and_recovers_the_lead_screw_term():

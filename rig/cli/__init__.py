@@ -6,9 +6,9 @@ module imports its work (the workflows, numpy, matplotlib) inside the function t
 so building the parser stays cheap: `zcam --help` imports none of the numerics.
 
 Exit codes are `zcam.rig.errors.ExitCode`, chosen by the type of what went wrong
-(`exit_code`): invalid input 2, a device or run failure 1, interrupted 130. Problems go to
-stderr as one line each. Anything else is an internal error: one line, exit 1, and the
-traceback with ZCAM_DEBUG=1.
+(`exit_code`): invalid input 2, a device, run or calibration failure 1 (every other
+`ZcamError`), interrupted 130. Problems go to stderr as one line each. Anything else is an
+internal error: one line, exit 1, and the traceback with ZCAM_DEBUG=1.
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any, NoReturn
 
-from zcam.config.errors import InputError
+from zcam.config.errors import InputError, ZcamError
 from zcam.config.files import software_version
 from zcam.config.names import command_line_names
-from zcam.rig.errors import AcquisitionStopped, ExitCode, PortBusy, RigError, exit_code
+from zcam.rig.errors import AcquisitionStopped, ExitCode, PortBusy, exit_code
 
 COMMANDS = (
     "demo",
@@ -165,7 +165,7 @@ def _failure_line(error: BaseException) -> str:
         return "interrupted"
     if isinstance(error, (InputError, OSError, AcquisitionStopped, PortBusy)):
         return str(error)
-    if isinstance(error, RigError):
+    if isinstance(error, ZcamError):
         return f"{error.__class__.__name__}: {error}"
     return (
         f"internal error: {error.__class__.__name__}: {error} "

@@ -61,6 +61,7 @@ import shutil
 import threading
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -1088,6 +1089,10 @@ def _new_record(
     return record
 
 
+Committed = Callable[[Event, np.ndarray, dict[str, Any]], None]
+"""Told of a frame once it is on disk: its event, the frame and its journal line."""
+
+
 class FrameWriter:
     """Commits frames through a `RunWriter` on one background thread, in submission order.
 
@@ -1095,12 +1100,17 @@ class FrameWriter:
     of the thread (a full disk: `StorageError`) stops it committing: the frames queued after it
     get no journal line, and `submit`, `check` and `flush` raise that error in the caller's
     thread. `close` waits for every pending frame; call it before the run record is written.
+    `committed`, when given, is called on the thread with each frame whose journal line is on
+    disk, before the next frame is written (the engine's sinks, rig.engine).
     """
 
-    def __init__(self, writer: RunWriter, depth: int = 4) -> None:
+    def __init__(
+        self, writer: RunWriter, depth: int = 4, committed: Committed | None = None
+    ) -> None:
         if depth < 1:
             raise InputError(f"depth: expected ≥ 1, got {depth}")
         self.writer = writer
+        self.committed = committed
         self._queue: queue.Queue[tuple[Event, np.ndarray, dict[str, Any]] | None] = queue.Queue(
             depth
         )
@@ -1139,7 +1149,9 @@ class FrameWriter:
                 if item is None:
                     return
                 if self._error is None:
-                    self.writer.write_frame(*item)
+                    entry = self.writer.write_frame(*item)
+                    if self.committed is not None:
+                        self.committed(item[0], item[1], entry)
             except OSError as exc:
                 self._error = _storage_error(self.writer.path, "write a frame", exc)
             except BaseException as exc:

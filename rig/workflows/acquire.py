@@ -17,24 +17,28 @@ camera's frames must be the profile's `sensor.shape` and `sensor.bit_depth`
 camera opens, before the stage homes or moves, and any opener's once they are up. A run that
 ends before its last frame raises `AcquisitionStopped` (its finished frames are kept,
 and `resume=True` continues it).
+
+Sinks (`rig.engine.FrameSink`) given to `acquire` see every frame of the session in plan order,
+each once it is on disk, then the session's end; a sink that raises stops the run with its frames
+kept (`AcquisitionStopped`, resumable), and the run on disk is the same with or without sinks.
 """
 
 from __future__ import annotations
 
 import logging
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from zcam.config.arguments import as_path, checked_bool
+from zcam.config.arguments import as_path, checked_bool, shown
 from zcam.config.errors import InputError
 from zcam.config.names import option
 from zcam.config.profile import Profile, load_profile
 from zcam.rig.devices.camera import Camera, check_camera_frames
 from zcam.rig.devices.factory import DeviceOpener, open_devices
-from zcam.rig.engine import Engine, FinishReason, RunState, RunStatus, StageSteps
+from zcam.rig.engine import Engine, FinishReason, FrameSink, RunState, RunStatus, StageSteps
 from zcam.rig.errors import AcquisitionStopped
 from zcam.rig.plan import checked_plan
 from zcam.rig.storage.runs import (
@@ -60,6 +64,18 @@ def as_profile(source: ProfileSource) -> Profile:
         return source
     what = "a Profile, a bundled profile's name or a profile file"
     return load_profile(as_path("profile", source, what))
+
+
+def checked_sinks(sinks: object) -> tuple[FrameSink, ...]:
+    """`sinks` as a tuple of `FrameSink`s, or InputError naming the parameter."""
+    if isinstance(sinks, list | tuple) and all(
+        isinstance(s, FrameSink) and not isinstance(s, type) for s in sinks
+    ):
+        return tuple(sinks)
+    raise InputError(
+        "sinks: expected a list of FrameSink objects (with methods frame(event, frame, "
+        f"metadata) and finished(status)), got {shown(sinks)}"
+    )
 
 
 def _frame_dtype(camera: Camera, profile: Profile) -> np.dtype:
@@ -97,11 +113,13 @@ def run_acquisition(
     progress: bool = False,
     devices: DeviceOpener = open_devices,
     callbacks: tuple[Callable[[RunStatus], None], ...] = (),
+    sinks: Sequence[FrameSink] = (),
 ) -> RunStatus:
     """Acquire (or resume) the profile's plan into `out`; return the engine's final status.
 
     The plan and the output folder are checked before any device is opened. `devices` opens
-    the stage and camera (the profile's own by default); `callbacks` see every status change.
+    the stage and camera (the profile's own by default); `callbacks` see every status change,
+    `sinks` every frame once it is on disk (rig.engine).
     """
     plan = checked_plan(profile)
     if leftover_folder(out):
@@ -140,6 +158,7 @@ def run_acquisition(
                 discard_frames=profile.camera.discard_frames,
                 progress=progress,
                 callbacks=callbacks,
+                sinks=sinks,
                 session="resume" if resume else "start",
                 steps=StageSteps.from_settings(profile.stage),
             )
@@ -168,6 +187,7 @@ def acquire(
     resume: bool = False,
     home: bool = False,
     progress: bool = True,
+    sinks: Sequence[FrameSink] = (),
 ) -> Run:
     """Acquire the profile's z-stack into the run folder `out` and return the run.
 
@@ -186,6 +206,11 @@ def acquire(
         controller needs it).
     progress
         Show a progress bar on stderr.
+    sinks
+        `FrameSink`s (``frame(event, frame, metadata)`` and ``finished(status)``) that see
+        every frame of this session in plan order, each once it is on disk, with its event
+        (``index``, ``gap_mm``) and its journal line, called on the frame writer's thread; then
+        the session's final status. A sink that raises stops the run (frames kept, resumable).
 
     Returns
     -------
@@ -197,7 +222,8 @@ def acquire(
     InputError
         The profile, the plan (soft limits) or `out` is invalid; nothing has moved.
     AcquisitionStopped
-        The run ended early (a device failure, or an interrupt); its frames are kept.
+        The run ended early (a device failure, a sink that raised, or an interrupt); its
+        frames are kept.
     RigError
         A device failed before the run began.
     """
@@ -208,6 +234,7 @@ def acquire(
         resume=checked_bool("resume", resume),
         home=checked_bool("home", home),
         progress=checked_bool("progress", progress),
+        sinks=checked_sinks(sinks),
     )
     if status.state is not RunState.COMPLETED:
         raise stopped_error(out, status)
