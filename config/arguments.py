@@ -7,7 +7,8 @@ per parameter, `NAME: expected …, got …`, with the value as Python writes it
 takes one of several forms (a depth, or one depth per run) says so in its field's
 `description`, which the line quotes instead of each form's complaint. A numpy scalar or array
 counts as the number or list it holds (`np.int64(30)` is an integer, `np.float64(2.5)` is not). A path argument is a `str`
-or an `os.PathLike` (`PathArgument` in a model, `as_path` alone).
+or an `os.PathLike` (`PathArgument` in a model, `as_path` alone). A line names the parameter as
+its reader knows it (`zcam.config.names.option`): on the command line, by its flag.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import pydantic
 from pydantic import BaseModel, BeforeValidator, ConfigDict
 
 from zcam.config.errors import InputError
+from zcam.config.names import option
 
 MAX_SHOWN = 80
 """Characters of a given value that a message quotes."""
@@ -112,6 +114,9 @@ def _lines(
             given = error.get("input")
             if sep and not isinstance(given, dict):
                 line = f"{head}, got {shown(given)}"
+        head, sep, rest = line.partition(": ")
+        if sep and head in model.model_fields:
+            line = f"{option(head)}: {rest}"
         if line not in lines:
             lines.append(line)
     return lines

@@ -1,9 +1,16 @@
 """Settings for reconstruction: the scene's depth range, the solver and its regularization.
 
+Two models: `ReconSettings` is a profile's `[recon]` block (its keys are the profile's:
+`depth_near_mm`, `depth_far_mm`, `bin`, `roi`), and `ReconOptions` is one reconstruction's
+options, with one name each, which the Python API's keywords (`zcam.reconstruct`), the command
+line's flags (`zcam reconstruct`: `--iters` is `iterations`, `--bin` `binning`, `--roi`
+`roi_px`, `--lambda` `lambda_rel`) and each task of a sweep are checked into once; an option
+left None takes the run profile's `[recon]` value (`ReconOptions.resolved`).
+
 `lambda_rel` is relative to the data (recon.solvers states the convention): for FISTA-L1 and TV,
 λ = lambda_rel · ‖Aᵀi‖∞ with A normalized to ‖A‖ = 1; for Tikhonov, λ = lambda_rel · ‖A‖². So
 one value works across exposures and operator scalings. Left unset, it is the solver's default
-(`DEFAULT_LAMBDA_REL`), measured on the paper's Fig. 5 experiment: FISTA localizes every point
+(`default_lambda_rel`), measured on the paper's Fig. 5 experiment: FISTA localizes every point
 from 0.1× to 3× its 0.003 (tests/test_paper_fig5.py); Tikhonov does at 0.003 too; TV at 0.003
 blurs the balls laterally by up to 1.4 voxels and localizes them at 3e-4 and 3e-5, so its
 default is 3e-4.
@@ -14,27 +21,62 @@ pixels into one and `roi` = [x, y, width, height] (pixels of the full frame) cro
 of interest first; the model then uses the binned pitch (recon.resample.SensorWindow).
 `scene_margin` widens the scene beyond the measurement laterally: voxels per side, or "auto" to
 hold every point whose shadow falls on the sensor at some gap (recon.reconstruct states the
-cost).
+cost). `model` is the forward model the solver fits (recon.reconstruct.ModelPath), `kernel` the
+mask it is built from, `planes` the frames it uses (recon.reconstruct.plan_problem).
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import model_validator
+from pydantic import AfterValidator, Field, model_validator
 
-from zcam.config.base import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Settings
+from zcam.config.arguments import Arguments
+from zcam.config.base import (
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    Settings,
+    Text,
+)
 
-DEFAULT_LAMBDA_REL = {"fista": 0.003, "tikhonov": 0.003, "tv": 0.0003}
+DEFAULT_LAMBDA_REL = {"tikhonov": 0.003, "fista": 0.003, "tv": 0.0003}
 DEFAULT_TOL = 0.0
 
 
+def solver_names() -> tuple[str, ...]:
+    """The solvers a profile's `solver` or a reconstruction's option may name."""
+    return tuple(DEFAULT_LAMBDA_REL)
+
+
+def default_lambda_rel(solver: str) -> float:
+    """The λ_rel `solver` takes when none is given (module docstring)."""
+    return DEFAULT_LAMBDA_REL[solver]
+
+
+def _known_solver(name: str) -> str:
+    if name not in solver_names():
+        raise ValueError(f"expected {solver_choices()}, got {name!r}")
+    return name
+
+
+def solver_choices() -> str:
+    """The solver names as a message lists them: 'tikhonov', 'fista' or 'tv'."""
+    *first, last = (repr(name) for name in solver_names())
+    return f"{', '.join(first)} or {last}" if first else last
+
+
+SolverName = Annotated[Text, AfterValidator(_known_solver)]
+"""The name of a solver (`solver_names`)."""
+
+
 class ReconSettings(Settings):
-    """How to turn a stack into a volume."""
+    """How to turn a stack into a volume: a profile's `[recon]` block."""
 
     depth_near_mm: PositiveFloat = 5.0
     depth_far_mm: PositiveFloat = 10.0
-    solver: Literal["tikhonov", "fista", "tv"] = "fista"
+    solver: SolverName = "fista"
     lambda_rel: PositiveFloat | None = None
     iterations: PositiveInt = 50
     tol: NonNegativeFloat = DEFAULT_TOL
@@ -47,7 +89,7 @@ class ReconSettings(Settings):
         return (
             self.lambda_rel
             if self.lambda_rel is not None
-            else DEFAULT_LAMBDA_REL[solver or self.solver]
+            else default_lambda_rel(solver or self.solver)
         )
 
     @model_validator(mode="after")
@@ -58,3 +100,74 @@ class ReconSettings(Settings):
                 f"and {self.depth_far_mm}"
             )
         return self
+
+
+PROFILE_DEFAULTS = ReconSettings()
+"""The `[recon]` block of a profile that says nothing about it."""
+
+
+class ReconOptions(Arguments):
+    """One reconstruction's options, checked before any work (`ReconOptions.checked(**options)`,
+    one `InputError` line per wrong option, naming it as its reader knows it: `binning` to a
+    Python caller, `--bin` on the command line). An option not given takes the run profile's
+    `[recon]` value (`resolved`); `lambda_rel` None is the solver's default."""
+
+    solver: SolverName = PROFILE_DEFAULTS.solver
+    lambda_rel: PositiveFloat | None = None
+    iterations: PositiveInt = PROFILE_DEFAULTS.iterations
+    tol: NonNegativeFloat = PROFILE_DEFAULTS.tol
+    model: Literal["sensor", "resampled"] = "sensor"
+    kernel: Literal["mask", "psf"] = "mask"
+    planes: Text | list[NonNegativeInt] = Field(
+        "all", description="'all', 'farthest' or a list of frame indices"
+    )
+    depth_range_mm: tuple[PositiveFloat, PositiveFloat] = Field(
+        (PROFILE_DEFAULTS.depth_near_mm, PROFILE_DEFAULTS.depth_far_mm),
+        description="(near, far) depths in mm, 0 < near < far",
+    )
+    binning: PositiveInt = PROFILE_DEFAULTS.bin
+    roi_px: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = Field(
+        PROFILE_DEFAULTS.roi, description="(x, y, width, height) in whole pixels"
+    )
+    scene_margin: Literal["auto"] | NonNegativeInt = Field(
+        PROFILE_DEFAULTS.scene_margin, description="'auto' or a whole number of voxels ≥ 0"
+    )
+
+    @classmethod
+    def from_keywords(cls, **keywords: Any) -> ReconOptions:
+        """`checked` options from keywords, a keyword that is None not given (the profile's)."""
+        return cls.checked(**{name: value for name, value in keywords.items() if value is not None})
+
+    @model_validator(mode="after")
+    def _near_before_far(self) -> ReconOptions:
+        near, far = self.depth_range_mm
+        if not near < far:
+            raise ValueError(f"depth_range_mm: expected 0 < near < far, got {near} {far}")
+        return self
+
+    def resolved(self, defaults: ReconSettings) -> ReconOptions:
+        """These options, each one not given taken from `defaults` (a run profile's `[recon]`
+        block), and `lambda_rel` from the solver's default when neither gives one."""
+        profile = {
+            "solver": defaults.solver,
+            "lambda_rel": defaults.lambda_rel,
+            "iterations": defaults.iterations,
+            "tol": defaults.tol,
+            "depth_range_mm": (defaults.depth_near_mm, defaults.depth_far_mm),
+            "binning": defaults.bin,
+            "roi_px": defaults.roi,
+            "scene_margin": defaults.scene_margin,
+        }
+        chosen = {**profile, **{name: getattr(self, name) for name in self.model_fields_set}}
+        if chosen["lambda_rel"] is None:
+            chosen["lambda_rel"] = default_lambda_rel(chosen["solver"])
+        return self.model_copy(update=chosen)
+
+    def updated(self, **keywords: Any) -> ReconOptions:
+        """These options with `keywords` given too (`from_keywords`: checked, None not given)."""
+        given = self.model_dump(include=self.model_fields_set)
+        return self.from_keywords(**{**given, **keywords})
+
+    def given(self) -> dict[str, Any]:
+        """The options given (not left to the profile), as JSON values."""
+        return self.model_dump(mode="json", include=self.model_fields_set)

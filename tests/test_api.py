@@ -345,9 +345,9 @@ def test_calibration_write_refuses_an_existing_file_and_a_missing_folder(tmp_pat
 
 
 def test_numpy_numbers_count_as_the_numbers_they_hold():
-    from zcam.rig.workflows.reconstruct import check_options
+    from zcam.config.recon import ReconOptions
 
-    options = check_options(
+    options = ReconOptions.checked(
         iterations=np.int64(30),
         lambda_rel=np.float32(0.5),
         planes=np.arange(3),
@@ -357,6 +357,6 @@ def test_numpy_numbers_count_as_the_numbers_they_hold():
     assert (options.iterations, options.lambda_rel, options.planes) == (30, 0.5, [0, 1, 2])
     assert (options.roi_px, options.depth_range_mm) == ((2, 0, 8, 8), (5.0, 10.0))
     with pytest.raises(zcam.InputError, match=r"^iterations: expected an integer, got 30.0$"):
-        check_options(iterations=np.float64(30))
+        ReconOptions.checked(iterations=np.float64(30))
     with pytest.raises(zcam.InputError, match=r"^binning: expected an integer, got True$"):
-        check_options(binning=np.bool_(True))
+        ReconOptions.checked(binning=np.bool_(True))

@@ -16,6 +16,7 @@ import scipy.fft
 import zarr
 
 from zcam.config.errors import InputError
+from zcam.config.recon import ReconOptions, solver_choices
 from zcam.recon.evaluate import locate_points
 from zcam.recon.grids import Axis, SceneGrid, inverse_gaps_mm
 from zcam.recon.masks import mask_from_name
@@ -146,17 +147,22 @@ def test_static_sensor_uses_one_frame_and_the_sensor_model_runs(stack, capsys):
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--iters", "0"], "--iters: expected ≥ 1"),
-        (["--lambda", "-1"], "--lambda: expected a finite value > 0"),
-        (["--lambda", "nan"], "--lambda: expected a finite value > 0"),
+        (["--iters", "0"], "--iters: expected greater than 0, got 0"),
+        (["--lambda", "-1"], "--lambda: expected greater than 0, got -1.0"),
+        (["--lambda", "nan"], "--lambda: expected a finite number, got nan"),
         (["--planes", "99"], "planes: expected indices in 0…11"),
         (["--planes", "near"], "planes: expected all, farthest or indices"),
         (["--kernel", "psf"], "the psf kernel needs a measured calibration"),
-        (["--tol", "-1"], "--tol: expected a finite value ≥ 0"),
-        (["--bin", "0"], "--bin: expected an integer ≥ 1"),
+        (["--tol", "-1"], "--tol: expected at least 0, got -1.0"),
+        (["--bin", "0"], "--bin: expected greater than 0, got 0"),
         (["--roi", "40", "0", "48", "48"], "roi: x + width and y + height must lie within"),
         (["--roi", "0", "0", "1", "8", "--bin", "2"], "roi: expected x, y ≥ 0 and width, height"),
-        (["--solver", "fista,admm"], "--solver: expected one or more of tikhonov,fista,tv"),
+        (
+            ["--solver", "fista,lsqr"],
+            f"--solver: expected {solver_choices()}, got 'lsqr'",
+        ),
+        (["--roi", "-1", "0", "8", "8"], "--roi: expected (x, y, width, height) in whole pixels"),
+        (["--depth-range-mm", "25", "10"], "--depth-range-mm: expected 0 < near < far"),
         (["--lambda", "0.01,x"], "--lambda: expected numbers separated by commas"),
     ],
 )
@@ -165,6 +171,40 @@ def test_bad_options_exit_2_with_one_line_and_no_output(stack, capsys, extra, me
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not (stack / "bad").exists()
+
+
+def test_the_command_line_parses_into_the_options_the_api_and_the_sweep_check():
+    from zcam.config.names import command_line_names
+    from zcam.config.recon import ReconSettings
+    from zcam.rig.cli import FLAGS, build_parser
+    from zcam.rig.cli.reconstruct import parse_options
+    from zcam.rig.workflows.sweep import sweep_options
+
+    argv = ["reconstruct", "r1", "r2", "--calibration", "c.json", "--iters", "7", "--bin", "2"]
+    argv += ["--roi", "1", "2", "8", "8", "--lambda", "0.01,0.1", "--solver", "tv"]
+    argv += ["--depth-range-mm", "6", "9", "--scene-margin", "0", "--model", "resampled"]
+    parsed = parse_options(build_parser().parse_args(argv))
+    common = dict(iterations=7, binning=2, roi_px=(1, 2, 8, 8), depth_range_mm=(6.0, 9.0))
+    api = [
+        ReconOptions.from_keywords(
+            solver="tv", lambda_rel=lam, model="resampled", scene_margin=0, **common
+        )
+        for lam in (0.01, 0.1)
+    ]
+    settings = [{"solver": "tv", "lambda_rel": lam, "model": "resampled"} for lam in (0.01, 0.1)]
+    sweep = sweep_options(ReconOptions.from_keywords(scene_margin=0, **common), settings)
+    assert parsed == api == sweep
+    profile = ReconSettings(solver="fista", iterations=30, bin=3, tol=0.5, depth_far_mm=12.0)
+    resolved = parsed[0].resolved(profile)
+    assert (resolved.solver, resolved.lambda_rel, resolved.iterations) == ("tv", 0.01, 7)
+    assert (resolved.binning, resolved.depth_range_mm, resolved.tol) == (2, (6.0, 9.0), 0.5)
+    defaults = ReconOptions().resolved(profile)
+    assert (defaults.solver, defaults.lambda_rel, defaults.binning) == ("fista", 0.003, 3)
+    assert defaults.depth_range_mm == (5.0, 12.0) and defaults.roi_px is None
+    with pytest.raises(InputError, match=r"^binning: expected greater than 0, got 0$"):
+        ReconOptions.from_keywords(binning=0)
+    with command_line_names(FLAGS), pytest.raises(InputError, match=r"^--bin: expected greater"):
+        ReconOptions.from_keywords(binning=0)
 
 
 def test_bad_depth_range_calibration_and_out_are_refused(stack, capsys):
@@ -321,7 +361,9 @@ def test_dry_run_prints_the_estimate_and_writes_nothing(stack, capsys):
 def test_an_estimate_beyond_the_free_memory_is_refused_with_a_binning_that_fits(
     stack, capsys, monkeypatch
 ):
-    setup = workflow.prepare(stack / "run", stack / "cal.json", depth_range_mm=(10.0, 25.0))
+    setup = workflow.prepare(
+        stack / "run", stack / "cal.json", ReconOptions(depth_range_mm=(10.0, 25.0))
+    )
     free = setup.estimate.peak_bytes - 1
     monkeypatch.setattr(workflow, "available_memory_bytes", lambda: free)
     assert reconstruct(stack, "too-big") == 2
@@ -384,15 +426,17 @@ def test_the_profile_recon_block_supplies_bin_roi_tol_and_margin(stack):
         update={"bin": 2, "roi": (0, 8, 64, 32), "tol": 1e-4, "scene_margin": 3}
     )
     run = dataclasses.replace(run, profile=run.profile.model_copy(update={"recon": recon}))
-    setup = workflow.prepare(run, stack / "cal.json", depth_range_mm=(10.0, 25.0))
+    setup = workflow.prepare(run, stack / "cal.json", ReconOptions(depth_range_mm=(10.0, 25.0)))
     assert setup.window.binning == 2 and setup.window.roi_px == (0, 8, 64, 32)
-    assert setup.plan.frame_shape == (16, 32) and setup.tol == 1e-4
+    assert setup.plan.frame_shape == (16, 32) and setup.options.tol == 1e-4
     assert setup.geometry.pixel_pitch_mm == pytest.approx(2 * PITCH_MM)
     assert setup.plan.scene.shape[1:] == (
         setup.plan.measurement.shape[1] + 6,
         setup.plan.measurement.shape[2] + 6,
     )
-    explicit = workflow.prepare(run, stack / "cal.json", binning=1, roi_px=None, scene_margin=0)
+    explicit = workflow.prepare(
+        run, stack / "cal.json", ReconOptions.from_keywords(binning=1, roi_px=None, scene_margin=0)
+    )
     assert (
         explicit.window.binning == 1
         and explicit.plan.scene.shape[1:] == (explicit.plan.measurement.shape[1:])
@@ -468,7 +512,7 @@ def test_a_sweep_out_is_checked_before_any_work_and_resume_is_respected(
     def no_work(*args, **kwargs):
         raise AssertionError("the sweep started before --out was checked")
 
-    monkeypatch.setattr("zcam.rig.workflows.sweep.reconstruct_many", no_work)
+    monkeypatch.setattr("zcam.rig.workflows.sweep.run_sweep", no_work)
     argv = ["-q", "reconstruct", str(stack / "run"), "--calibration", str(stack / "cal.json")]
     argv += ["--lambda-rel", "0.001,0.01"]
     (tmp_path / "a-file").write_text("x")
@@ -486,7 +530,7 @@ def test_a_sweep_out_is_checked_before_any_work_and_resume_is_respected(
     # The sweep itself resumes in test_sweep.py; here only that the CLI lets --resume through.
     finished = []
     monkeypatch.setattr(
-        "zcam.rig.workflows.sweep.reconstruct_many",
+        "zcam.rig.workflows.sweep.run_sweep",
         lambda *args, **kwargs: finished.append(kwargs["resume"]) or _no_outcome(),
     )
     assert zcam([*argv, "--out", str(tmp_path / "sweep"), "--resume", "--json"]) == 0

@@ -37,10 +37,13 @@ import argparse
 import json
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from zcam.config.errors import InputError
 from zcam.rig.storage.outputs import check_output_folder
+
+if TYPE_CHECKING:
+    from zcam.config.recon import ReconOptions
 
 log = logging.getLogger(__name__)
 
@@ -53,23 +56,26 @@ SCENE_MARGIN_HELP = (
 )
 
 
-def _floats(option: str, text: str) -> list[float]:
+def _floats(option: str, text: str | None) -> list[float | None]:
+    """A comma list of numbers (checked by the options model), or [None] for no flag."""
+    if text is None:
+        return [None]
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise InputError(f"{option}: expected numbers separated by commas, got {text!r}") from None
-    if not values or not all(v > 0 and v != float("inf") for v in values):
-        raise InputError(f"{option}: expected a finite value > 0 (or a comma list), got {text!r}")
-    return values
+        values = []
+    if not values:
+        raise InputError(f"{option}: expected numbers separated by commas, got {text!r}")
+    return list(values)
 
 
-def _names(option: str, text: str | None, allowed: tuple[str, ...]) -> list[str | None]:
+def _names(option: str, text: str | None) -> list[str | None]:
+    """A comma list of names (checked by the options model), or [None] for no flag."""
     if text is None:
         return [None]
     names = [v.strip() for v in text.split(",") if v.strip()]
-    bad = [n for n in names if n not in allowed]
-    if not names or bad:
-        raise InputError(f"{option}: expected one or more of {','.join(allowed)}, got {text!r}")
+    if not names:
+        raise InputError(f"{option}: expected one or more names separated by commas, got {text!r}")
     return list(names)
 
 
@@ -86,7 +92,7 @@ def scene_margin(text: str) -> str | int:
     return value
 
 
-def is_sweep(args: argparse.Namespace, settings: list[dict[str, Any]]) -> bool:
+def is_sweep(args: argparse.Namespace, settings: list[ReconOptions]) -> bool:
     """Several runs or settings, or a scheduler named: a sweep into DIR/<run>/<setting>/."""
     return not (
         len(args.run) == 1 and len(settings) == 1 and args.scheduler in (None, "sequential")
@@ -113,7 +119,7 @@ def check_out(args: argparse.Namespace, sweep: bool) -> None:
 
 
 def check_paths(args: argparse.Namespace) -> None:
-    """Refuse a missing --calibration and bad numbers before any work."""
+    """Refuse a missing --calibration before any work."""
     if args.calibration.is_dir():
         raise InputError(
             f"--calibration {args.calibration}: expected a calibration file (zcam calibrate --out), "
@@ -121,74 +127,56 @@ def check_paths(args: argparse.Namespace) -> None:
         )
     if not args.calibration.is_file():
         raise InputError(f"--calibration {args.calibration}: no such file")
-    if args.iters is not None and args.iters < 1:
-        raise InputError(f"--iters: expected ≥ 1, got {args.iters}")
-    if args.tol is not None and not 0 <= args.tol < float("inf"):
-        raise InputError(f"--tol: expected a finite value ≥ 0, got {args.tol}")
-    if args.bin is not None and args.bin < 1:
-        raise InputError(f"--bin: expected an integer ≥ 1, got {args.bin}")
-    if args.roi is not None and any(v < 0 for v in args.roi):
-        raise InputError(f"--roi: expected x y width height ≥ 0, got {args.roi}")
-    if args.depth_range_mm is not None:
-        near, far = args.depth_range_mm
-        if not (0 < near < far < float("inf")):
-            raise InputError(f"--depth-range-mm: expected 0 < A < B, got {near} {far}")
 
 
-def _settings(args: argparse.Namespace) -> list[dict[str, Any]]:
-    """Every (solver, λ, model) the options name, as reconstruct keywords."""
-    lambdas: list[float | None] = (
-        [None] if args.lambda_rel is None else list(_floats("--lambda", args.lambda_rel))
+def parse_options(args: argparse.Namespace) -> list[ReconOptions]:
+    """The options of every setting the flags name (a comma list in --solver, --lambda or
+    --model makes several), parsed into the options model, which checks them."""
+    from zcam.config.recon import ReconOptions
+    from zcam.rig.workflows.sweep import sweep_options
+
+    common = ReconOptions.from_keywords(
+        iterations=args.iters,
+        tol=args.tol,
+        kernel=args.kernel,
+        planes=args.planes,
+        depth_range_mm=tuple(args.depth_range_mm) if args.depth_range_mm else None,
+        binning=args.bin,
+        roi_px=tuple(args.roi) if args.roi else None,
+        scene_margin=args.scene_margin,
     )
-    solvers = _names("--solver", args.solver, ("tikhonov", "fista", "tv"))
-    models = _names("--model", args.model, ("sensor", "resampled"))
-    return [
-        {"solver": solver, "lambda_rel": lam, "model": model or "sensor"}
-        for model in models
-        for solver in solvers
-        for lam in lambdas
+    settings = [
+        {"solver": solver, "lambda_rel": lam, "model": model}
+        for model in _names("--model", args.model)
+        for solver in _names("--solver", args.solver)
+        for lam in _floats("--lambda", args.lambda_rel)
     ]
+    return sweep_options(common, settings)
 
 
-def _common(args: argparse.Namespace) -> dict[str, Any]:
-    return {
-        "iterations": args.iters,
-        "tol": args.tol,
-        "kernel": args.kernel,
-        "planes": args.planes,
-        "depth_range_mm": tuple(args.depth_range_mm) if args.depth_range_mm else None,
-        "binning": args.bin,
-        "roi_px": tuple(args.roi) if args.roi else None,
-        "scene_margin": args.scene_margin,
-    }
-
-
-def _dry_run(args: argparse.Namespace, settings: list[dict[str, Any]]) -> int:
+def _dry_run(args: argparse.Namespace, settings: list[ReconOptions]) -> int:
     from zcam.rig.workflows.reconstruct import prepare
 
     estimates = []
     for run in args.run:
-        for setting in settings:
-            setup = prepare(run, args.calibration, **setting, **_common(args))
+        for options in settings:
+            setup = prepare(run, args.calibration, options)
             estimates.append(setup.summary())
             if not args.json:
-                print(f"{run}: {setup.solver}, {setup.model}: {setup.estimate.describe()}")
+                print(
+                    f"{run}: {setup.options.solver}, {setup.options.model}: "
+                    f"{setup.estimate.describe()}"
+                )
     if args.json:
         print(json.dumps(estimates if len(estimates) > 1 else estimates[0], indent=2))
     return 0
 
 
-def _single(args: argparse.Namespace, setting: dict[str, Any]) -> int:
+def _single(args: argparse.Namespace, options: ReconOptions) -> int:
     from zcam.rig.cli.acquire import show_progress
     from zcam.rig.workflows.reconstruct import check_memory, execute, prepare
 
-    setup = prepare(
-        args.run[0],
-        args.calibration,
-        **setting,
-        **_common(args),
-        allow_damaged=args.allow_damaged,
-    )
+    setup = prepare(args.run[0], args.calibration, options, allow_damaged=args.allow_damaged)
     log.info("estimate: %s", setup.estimate.describe())
     check_memory(setup)
     result = execute(setup, progress=show_progress(args))
@@ -209,19 +197,18 @@ def _single(args: argparse.Namespace, setting: dict[str, Any]) -> int:
     return 0
 
 
-def _sweep(args: argparse.Namespace, settings: list[dict[str, Any]]) -> int:
-    from zcam.rig.workflows.sweep import reconstruct_many
+def _sweep(args: argparse.Namespace, settings: list[ReconOptions]) -> int:
+    from zcam.rig.workflows.sweep import run_sweep
 
-    outcome = reconstruct_many(
+    outcome = run_sweep(
         args.run,
         args.calibration,
         args.out,
-        settings=settings,
+        settings,
         scheduler=None if args.scheduler in (None, "local", "sequential") else args.scheduler,
         use_dask=args.scheduler != "sequential",
         resume=args.resume,
         progress=not getattr(args, "quiet", False),
-        **_common(args),
     )
     if args.json:
         print(json.dumps(outcome.index, indent=2))
@@ -237,7 +224,7 @@ def _sweep(args: argparse.Namespace, settings: list[dict[str, Any]]) -> int:
 
 def _command(args: argparse.Namespace) -> int:
     check_paths(args)
-    settings = _settings(args)
+    settings = parse_options(args)
     sweep = is_sweep(args, settings)
     check_out(args, sweep)
     if args.dry_run:

@@ -39,6 +39,7 @@ import numpy as np
 from zcam.config import toml_text
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile, load_profile
+from zcam.config.recon import ReconOptions
 from zcam.config.sim import SpheresScene
 from zcam.recon.evaluate import locate_points
 from zcam.recon.reconstruct import auto_scene_margin
@@ -123,7 +124,7 @@ def truth_scene(
     A ball of radius r at (x, y, z) spans x̃ ∈ x/z ± r/(z − r) (and ỹ alike); the margin is
     how far the farthest ball's edge lies past the measurement's own extent, plus the pad.
     """
-    setup = prepare(run, calibration, scene_margin=0)
+    setup = prepare(run, calibration, ReconOptions.from_keywords(scene_margin=0))
     scene = setup.plan.scene
     centres = scene_centres_mm(profile)
     radius_mm = float(_spheres(profile).diameter_mm) / 2
@@ -135,7 +136,7 @@ def truth_scene(
         below = (axis.start - np.min(centre - reach)) / axis.step
         above = (np.max(centre + reach) - end) / axis.step
         beyond = max(beyond, int(np.ceil(max(below, above, 0.0))))
-    auto = auto_scene_margin(setup.mask, setup.plan.measurement, setup.depth_range_mm[0])
+    auto = auto_scene_margin(setup.mask, setup.plan.measurement, setup.options.depth_range_mm[0])
     return {
         "margin_voxels": beyond + pad_voxels,
         "pad_voxels": pad_voxels,

@@ -13,8 +13,9 @@ tests/test_sensor_model.py, benchmarks/resample.py); both localize every Fig. 5 
 test_paper_fig5.py), and on the demo rig the sensor path also centres the ball on the nearest
 end plane (Δỹ 0.01 voxel against 1.01 resampled), at the same cost per iteration.
 
-Before any frame is read, `prepare` resolves the options (the profile's `[recon]` supplies what
-is not given), applies the binning and region of interest (`recon.resample.SensorWindow`: the
+Before any frame is read, `prepare` resolves the options (a `config.recon.ReconOptions`, which
+`reconstruct`'s keywords, the command line's flags and a sweep's tasks are checked into once;
+the profile's `[recon]` supplies what is not given), applies the binning and region of interest (`recon.resample.SensorWindow`: the
 model uses the binned pitch) and plans the problem; its `estimate` gives the peak memory and
 time, which `reconstruct` logs and checks against the memory available (`check_memory` refuses
 with one line naming a binning that fits). `execute` then runs it. The Cartesian volume is
@@ -44,23 +45,15 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import Field, model_validator
 
 from zcam.calib.record import Calibration, check_fitted_mask
-from zcam.config.arguments import Arguments, checked_bool
-from zcam.config.base import (
-    Bool,
-    NonNegativeFloat,
-    NonNegativeInt,
-    PositiveFloat,
-    PositiveInt,
-    Text,
-)
+from zcam.config.arguments import checked_bool
 from zcam.config.errors import InputError
 from zcam.config.names import option, setting
+from zcam.config.recon import ReconOptions
 from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
 from zcam.recon.masks import Mask, mask_from_settings
@@ -202,47 +195,6 @@ def kernel_mask(
     return measured
 
 
-class ReconstructOptions(Arguments):
-    """The options of `reconstruct` (and of each task of a sweep), checked before any work.
-
-    None leaves an option to the run profile's `[recon]` block.
-    """
-
-    solver: Literal["tikhonov", "fista", "tv"] | None = None
-    lambda_rel: PositiveFloat | None = None
-    iterations: PositiveInt | None = None
-    tol: NonNegativeFloat | None = None
-    model: Literal["sensor", "resampled"] = ModelPath.SENSOR.value
-    kernel: Literal["mask", "psf"] = "mask"
-    planes: Text | list[NonNegativeInt] = Field(
-        "all", description="'all', 'farthest' or a list of frame indices"
-    )
-    depth_range_mm: tuple[PositiveFloat, PositiveFloat] | None = Field(
-        None, description="(near, far) depths in mm, 0 < near < far"
-    )
-    binning: PositiveInt | None = None
-    roi_px: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = Field(
-        None, description="(x, y, width, height) in whole pixels"
-    )
-    scene_margin: Literal["auto"] | NonNegativeInt | None = Field(
-        None, description="'auto' or a whole number of voxels ≥ 0"
-    )
-    allow_damaged: Bool = False
-
-    @model_validator(mode="after")
-    def _near_before_far(self) -> ReconstructOptions:
-        if self.depth_range_mm is not None:
-            near, far = self.depth_range_mm
-            if not near < far:
-                raise ValueError(f"depth_range_mm: expected 0 < near < far, got {near} {far}")
-        return self
-
-
-def check_options(**options: Any) -> ReconstructOptions:
-    """`ReconstructOptions` from keywords, or InputError naming each wrong one."""
-    return ReconstructOptions.checked(**options)
-
-
 def as_calibration(source: Calibration | str | Path) -> tuple[Calibration, Path | None]:
     """A calibration and the file it came from (None for one given as an object)."""
     if isinstance(source, Calibration):
@@ -259,21 +211,14 @@ def as_calibration(source: Calibration | str | Path) -> tuple[Calibration, Path 
 
 @dataclass
 class ReconstructionSetup:
-    """A reconstruction with every option resolved and its problem planned; nothing large
-    is loaded yet (`prepare`). `estimate` is its peak memory and time."""
+    """A reconstruction with every option resolved (`options`: none is None) and its problem
+    planned; nothing large is loaded yet (`prepare`). `estimate` is its peak memory and time."""
 
     run: Run
     calibration: Calibration
     calibration_path: Path | None
-    solver: str
-    lambda_rel: float
-    iterations: int
-    tol: float
-    model: str
-    kernel: str
-    depth_range_mm: tuple[float, float]
+    options: ReconOptions
     window: SensorWindow
-    scene_margin: SceneMargin
     mask: Mask
     geometry: StackGeometry
     """The frames' geometry as the model sees them: windowed and binned."""
@@ -282,20 +227,27 @@ class ReconstructionSetup:
     warnings: list[str] = field(default_factory=list)
     """What `prepare` warned about, which the volume's summary also records."""
 
+    @property
+    def lambda_rel(self) -> float:
+        """λ_rel: the option's, else the profile's, else the solver's default."""
+        assert self.options.lambda_rel is not None, "prepare resolves it"
+        return self.options.lambda_rel
+
     def summary(self) -> dict[str, Any]:
         """The options and the estimate, as `--dry-run` prints them."""
+        options = self.options
         return {
             "run": str(self.run.path),
-            "solver": self.solver,
+            "solver": options.solver,
             "lambda_rel": self.lambda_rel,
-            "iterations": self.iterations,
-            "tol": self.tol,
-            "model": self.model,
-            "kernel": self.kernel,
-            "depth_range_mm": list(self.depth_range_mm),
+            "iterations": options.iterations,
+            "tol": options.tol,
+            "model": options.model,
+            "kernel": options.kernel,
+            "depth_range_mm": list(options.depth_range_mm),
             "bin": self.window.binning,
             "roi": list(self.window.roi_px) if self.window.roi_px else None,
-            "scene_margin": self.scene_margin,
+            "scene_margin": options.scene_margin,
             "frame_shape": list(self.plan.frame_shape),
             "pixel_pitch_mm": self.geometry.pixel_pitch_mm,
             "estimate": self.estimate.to_dict(),
@@ -351,47 +303,19 @@ def _rates(fft: tuple[int, ...]) -> MachineRates:
 def prepare(
     run: RunSource,
     calibration: Calibration | str | Path,
+    options: ReconOptions | None = None,
     *,
-    solver: str | None = None,
-    lambda_rel: float | None = None,
-    iterations: int | None = None,
-    tol: float | None = None,
-    model: str = ModelPath.SENSOR.value,
-    kernel: str = "mask",
-    planes: str | Sequence[int] = "all",
-    depth_range_mm: tuple[float, float] | None = None,
-    binning: int | None = None,
-    roi_px: Sequence[int] | None = None,
-    scene_margin: SceneMargin | None = None,
     allow_damaged: bool = False,
 ) -> ReconstructionSetup:
-    """Resolve a reconstruction's options against the run's profile and plan it (no frames
-    are read). Parameters as `reconstruct`."""
-    options = check_options(
-        solver=solver,
-        lambda_rel=lambda_rel,
-        iterations=iterations,
-        tol=tol,
-        model=model,
-        kernel=kernel,
-        planes=planes,
-        depth_range_mm=depth_range_mm,
-        binning=binning,
-        roi_px=roi_px,
-        scene_margin=scene_margin,
-        allow_damaged=allow_damaged,
-    )
-    run = as_run(run).verified(options.allow_damaged)
+    """Resolve a reconstruction's options (checked: `ReconOptions.checked`; default: all left
+    to the profile) against the run's profile and plan it; no frames are read. `allow_damaged`
+    as `reconstruct`'s."""
+    run = as_run(run).verified(allow_damaged)
     warn_saturated(run)
     calibration, calibration_path = as_calibration(calibration)
-    settings = run.profile.recon
-    near, far = options.depth_range_mm or (settings.depth_near_mm, settings.depth_far_mm)
-    solver = options.solver or settings.solver
-    window = SensorWindow(
-        options.binning or settings.bin,
-        options.roi_px if options.roi_px is not None else settings.roi,
-    )
-    margin = options.scene_margin if options.scene_margin is not None else settings.scene_margin
+    resolved = (options or ReconOptions()).resolved(run.profile.recon)
+    near, far = resolved.depth_range_mm
+    window = SensorWindow(resolved.binning, resolved.roi_px)
     check_fitted_mask(calibration, run_mask(run), str(run.path), _named(calibration_path))
     full = calibrated_geometry(run, calibration)
     note = extrapolation_note(run, calibration, full, calibration_path)
@@ -399,23 +323,22 @@ def prepare(
         warnings.warn(note, stacklevel=2)
     full_shape = frame_shape(run)
     geometry = window_geometry(full, full_shape, window)
-    mask = kernel_mask(options.kernel, run, calibration, calibration_path)
+    mask = kernel_mask(resolved.kernel, run, calibration, calibration_path)
     plan = plan_problem(
         geometry,
         window.shape(full_shape),
         mask,
         depth_near_mm=near,
         depth_far_mm=far,
-        model=ModelPath(options.model),
-        planes=options.planes,
-        scene_margin=margin,
+        model=ModelPath(resolved.model),
+        planes=resolved.planes,
+        scene_margin=resolved.scene_margin,
         off_axis=window.roi_px is not None,
     )
-    iterations = options.iterations or settings.iterations
     estimate = estimate_resources(
         plan,
-        solver=solver,
-        iterations=iterations,
+        solver=resolved.solver,
+        iterations=resolved.iterations,
         rates=_rates(plan.fft_shape),
         baseline_bytes=resident_bytes(),
         load_bytes=_load_bytes(run, window),
@@ -425,17 +348,8 @@ def prepare(
         run=run,
         calibration=calibration,
         calibration_path=calibration_path,
-        solver=solver,
-        lambda_rel=(
-            options.lambda_rel if options.lambda_rel is not None else settings.lambda_for(solver)
-        ),
-        iterations=iterations,
-        tol=options.tol if options.tol is not None else settings.tol,
-        model=options.model,
-        kernel=options.kernel,
-        depth_range_mm=(near, far),
+        options=resolved,
         window=window,
-        scene_margin=margin,
         mask=mask,
         geometry=geometry,
         plan=plan,
@@ -468,19 +382,19 @@ def check_memory(setup: ReconstructionSetup, available_bytes: int | None = None)
                 ),
                 shape,
                 setup.mask,
-                depth_near_mm=setup.depth_range_mm[0],
-                depth_far_mm=setup.depth_range_mm[1],
-                model=ModelPath(setup.model),
+                depth_near_mm=setup.options.depth_range_mm[0],
+                depth_far_mm=setup.options.depth_range_mm[1],
+                model=ModelPath(setup.options.model),
                 planes=setup.plan.planes,
-                scene_margin=setup.scene_margin,
+                scene_margin=setup.options.scene_margin,
                 off_axis=window.roi_px is not None,
             )
         except InputError:
             break
         estimate = estimate_resources(
             trial_plan,
-            solver=setup.solver,
-            iterations=setup.iterations,
+            solver=setup.options.solver,
+            iterations=setup.options.iterations,
             rates=_rates(trial_plan.fft_shape),
             baseline_bytes=needed - max(setup.estimate.phases_bytes.values()),
             load_bytes=_load_bytes(setup.run, window),
@@ -567,10 +481,7 @@ def reconstruct(
     Raises `InputError` before anything large is allocated when the estimated peak memory
     exceeds the memory available ("needs 31 GB, 22 GB free: try --bin 2").
     """
-    progress = checked_bool("progress", progress)
-    setup = prepare(
-        run,
-        calibration,
+    options = ReconOptions.from_keywords(
         solver=solver,
         lambda_rel=lambda_rel,
         iterations=iterations,
@@ -582,8 +493,10 @@ def reconstruct(
         binning=binning,
         roi_px=roi_px,
         scene_margin=scene_margin,
-        allow_damaged=allow_damaged,
     )
+    progress = checked_bool("progress", progress)
+    allow_damaged = checked_bool("allow_damaged", allow_damaged)
+    setup = prepare(run, calibration, options, allow_damaged=allow_damaged)
     log.info("estimate: %s", setup.estimate.describe())
     check_memory(setup)
     return execute(setup, progress=progress)
@@ -604,15 +517,15 @@ def execute(
     """Run a prepared reconstruction; `cache` reuses operators built for the same mask, grids
     and geometry (a sweep's worker keeps one), `workers` FFT threads (default: every core)."""
     start = time.perf_counter()
-    run, plan = setup.run, setup.plan
+    run, plan, options = setup.run, setup.plan, setup.options
     frames = load_frames(setup)
-    near, far = setup.depth_range_mm
+    near, far = options.depth_range_mm
     log.info(
         "%d frames of %d×%d (bin %d), %s model, %s kernel, depths %g–%g mm",
         *frames.shape,
         setup.window.binning,
-        setup.model,
-        setup.kernel,
+        options.model,
+        options.kernel,
         near,
         far,
     )
@@ -630,10 +543,10 @@ def execute(
     )
     solution = solve_problem(
         problem,
-        solver=setup.solver,
+        solver=options.solver,
         lambda_rel=setup.lambda_rel,
-        iterations=setup.iterations,
-        tol=setup.tol,
+        iterations=options.iterations,
+        tol=options.tol,
         progress=progress,
         rank=setup.estimate.deflation_rank or None,
     )
@@ -641,24 +554,26 @@ def execute(
     del problem, solution
     log.info(
         "%s: %d iterations in %.1f s (%s)",
-        setup.solver,
+        options.solver,
         result.iterations,
         result.elapsed_s,
         result.stop_reason,
     )
     cartesian, axes_mm = cartesian_volume(result.volume, scene)
     summary = {
-        "title": f"{run.path.name}: {setup.solver}, λ_rel {setup.lambda_rel:g}, {setup.model} model",
+        "title": (
+            f"{run.path.name}: {options.solver}, λ_rel {setup.lambda_rel:g}, {options.model} model"
+        ),
         "run": str(run.path),
         "calibration": str(setup.calibration_path) if setup.calibration_path else None,
-        "solver": setup.solver,
+        "solver": options.solver,
         "lambda_rel": setup.lambda_rel,
         "lambda_abs": result.lambda_abs,
         "iterations": result.iterations,
-        "tol": setup.tol,
+        "tol": options.tol,
         "stop_reason": str(result.stop_reason),
-        "model": setup.model,
-        "kernel": setup.kernel,
+        "model": options.model,
+        "kernel": options.kernel,
         "planes": plan.planes,
         "skipped_frames": run.skipped_json(),
         "warnings": list(setup.warnings),
@@ -666,7 +581,7 @@ def execute(
         "bin": setup.window.binning,
         "roi": list(setup.window.roi_px) if setup.window.roi_px else None,
         "pixel_pitch_mm": setup.geometry.pixel_pitch_mm,
-        "scene_margin": setup.scene_margin,
+        "scene_margin": options.scene_margin,
         "scene_shape": list(scene.shape),
         "estimate": setup.estimate.to_dict(),
         "history": result.history,

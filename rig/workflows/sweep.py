@@ -49,6 +49,7 @@ from tqdm import tqdm
 from zcam.calib.record import Calibration
 from zcam.config.errors import InputError
 from zcam.config.files import write_json_atomic
+from zcam.config.recon import ReconOptions
 from zcam.recon.operator import usable_cores
 from zcam.recon.reconstruct import OperatorCache
 from zcam.rig.storage.volume_figures import max_projections, write_comparison
@@ -58,7 +59,6 @@ from zcam.rig.workflows.reconstruct import (
     ReconstructionSetup,
     as_calibration,
     available_memory_bytes,
-    check_options,
     execute,
     prepare,
 )
@@ -126,7 +126,7 @@ def run_task(spec: dict[str, Any]) -> dict[str, Any]:
     if (out / SUMMARY_NAME).is_file():
         summary = json.loads((out / SUMMARY_NAME).read_text(encoding="utf-8"))
         return {"status": "kept", "summary": summary, "out": str(out), "task_s": 0.0}
-    setup = prepare(spec["run"], spec["calibration"], **spec["options"])
+    setup = prepare(spec["run"], spec["calibration"], spec["options"])
     cache = _worker_cache()
     builds = cache.builds
     result = execute(setup, progress=False, cache=cache, workers=spec["fft_workers"])
@@ -205,27 +205,57 @@ def reconstruct_many(
         False runs the tasks in this process one after another.
     options
         The other keywords of `reconstruct` (iterations, tol, kernel, planes, depth_range_mm,
-        binning, roi_px, scene_margin), the same for every task.
+        binning, roi_px, scene_margin), the same for every task; each task's are checked
+        into one `config.recon.ReconOptions` before any work.
 
     Returns
     -------
     SweepOutcome
         `.results` (one `TaskResult` per task, in sweep order) and `.index` (sweep.json).
     """
-    out = Path(out)
-    settings = [dict(s) for s in (settings or [{}])]
+    common = ReconOptions.from_keywords(**options)
+    return run_sweep(
+        runs,
+        calibration,
+        out,
+        sweep_options(common, settings or [{}]),
+        scheduler=scheduler,
+        n_workers=n_workers,
+        resume=resume,
+        progress=progress,
+        callback=callback,
+        use_dask=use_dask,
+    )
+
+
+def sweep_options(common: ReconOptions, settings: Sequence[dict[str, Any]]) -> list[ReconOptions]:
+    """One task's options per setting (a dict of `SETTING_KEYS`, None not given) over `common`,
+    each checked (InputError naming the option)."""
+    choices = []
     for setting in settings:
         unknown = set(setting) - set(SETTING_KEYS)
         if unknown:
             raise InputError(f"settings: unknown keys {sorted(unknown)}; expected {SETTING_KEYS}")
-        check_options(
-            solver=setting.get("solver"),
-            lambda_rel=setting.get("lambda_rel"),
-            iterations=options.get("iterations"),
-            model=setting.get("model") or "sensor",
-            kernel=options.get("kernel", "mask"),
-            depth_range_mm=options.get("depth_range_mm"),
-        )
+        choices.append(common.updated(**setting))
+    return choices
+
+
+def run_sweep(
+    runs: Sequence[RunSource],
+    calibration: Calibration | str | Path,
+    out: str | Path,
+    choices: Sequence[ReconOptions],
+    *,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    callback: Callable[[TaskResult], Any] | None = None,
+    use_dask: bool = True,
+) -> SweepOutcome:
+    """`reconstruct_many` with each setting's options checked already (`sweep_options`: they
+    differ in `SETTING_KEYS` alone)."""
+    out = Path(out)
     if out.exists() and not resume:
         raise InputError(f"{out}: already exists; choose another folder, or resume")
     if out.exists() and not out.is_dir():
@@ -238,12 +268,11 @@ def reconstruct_many(
     calibration_spec: Calibration | str = (
         str(calibration_path.resolve()) if calibration_path is not None else calibration_object
     )
-    tasks: list[tuple[str, str, dict[str, Any], ReconstructionSetup]] = []
+    tasks: list[tuple[str, str, ReconOptions, ReconstructionSetup]] = []
     for run, name in zip(opened, names, strict=True):
-        for setting in settings:
-            chosen = {**options, **{k: v for k, v in setting.items() if v is not None}}
-            setup = prepare(run, calibration_object, **chosen)
-            label = setting_name(setup.solver, setup.lambda_rel, setup.model)
+        for chosen in choices:
+            setup = prepare(run, calibration_object, chosen)
+            label = setting_name(setup.options.solver, setup.lambda_rel, setup.options.model)
             tasks.append((name, label, chosen, setup))
     labels = [(name, label) for name, label, _, _ in tasks]
     if len(set(labels)) != len(labels):
@@ -261,8 +290,10 @@ def reconstruct_many(
         "schema_version": SWEEP_SCHEMA_VERSION,
         "calibration": str(calibration_path) if calibration_path else None,
         "runs": [str(run.path) for run in opened],
-        "settings": settings,
-        "options": {k: v for k, v in options.items()},
+        "settings": [
+            {k: v for k, v in choice.given().items() if k in SETTING_KEYS} for choice in choices
+        ],
+        "options": {k: v for k, v in choices[0].given().items() if k not in SETTING_KEYS},
         "estimate_peak_bytes": peak,
         "tasks": [],
     }
