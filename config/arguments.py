@@ -21,6 +21,7 @@ import pydantic
 from pydantic import BaseModel, BeforeValidator, ConfigDict
 
 from zcam.config.errors import InputError
+from zcam.config.messages import validation_lines
 from zcam.config.names import option
 
 MAX_SHOWN = 80
@@ -97,8 +98,6 @@ def _lines(
 ) -> list[str]:
     """One line per wrong parameter: its field's description when it has one, else the line a
     profile would get, in a Python caller's words and with the value as Python writes it."""
-    from zcam.config.profile import validation_lines
-
     lines: list[str] = []
     for error, line in zip(
         exc.errors(include_url=False), validation_lines(exc, model), strict=True

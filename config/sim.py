@@ -38,6 +38,7 @@ from zcam.config.base import (
     Text,
 )
 from zcam.config.errors import InputError
+from zcam.config.messages import validation_lines
 
 Vector3 = tuple[Finite, Finite, Finite]
 
@@ -282,8 +283,6 @@ class StageFaults(Settings):
         try:
             return cls.model_validate(values)
         except ValidationError as exc:
-            from zcam.config.profile import validation_lines
-
             raise InputError(
                 f"--faults: {validation_lines(exc, cls)[0]} (keys: {', '.join(cls.model_fields)})"
             ) from None

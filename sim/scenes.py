@@ -19,6 +19,7 @@ import numpy as np
 import pydantic
 
 from zcam.config.errors import InputError
+from zcam.config.messages import validation_lines
 from zcam.config.sim import (
     CloudScene,
     FileScene,
@@ -61,7 +62,7 @@ class TexturedPlane:
             + self.tilt[1] * (y_mm - self.centre_mm[1])
         )
 
-    def covers(self, x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
+    def covers(self, x_mm: np.ndarray | float, y_mm: np.ndarray | float) -> np.ndarray:
         """True where (x, y) lies inside the rectangle."""
         return (np.abs(x_mm - self.centre_mm[0]) <= self.size_mm[0] / 2) & (
             np.abs(y_mm - self.centre_mm[1]) <= self.size_mm[1] / 2
@@ -214,8 +215,6 @@ def scene_from_object(settings: ObjectSettings, base_dir: Path | None = None) ->
 
 def load_scene_file(path: Path) -> Scene:
     """Read a TOML scene file of `[[objects]]`; problems raise `InputError` naming the file."""
-    from zcam.config.profile import validation_lines
-
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:

@@ -136,7 +136,7 @@ def _true_gap_never_reaches_the_mask(
     """Fail any test whose simulated sensor reached a true gap ≤ 0 (at or past the mask).
 
     Every simulated stage records the smallest true gap its carriage reached when it closes
-    (zcam.rig.devices.simulated.record_true_gap), in this process or a `zcam` subprocess, to the
+    (zcam.rig.devices.factory.record_true_gap), in this process or a `zcam` subprocess, to the
     file named by ZCAM_SIM_TRUE_GAP_LOG.
     """
     log_path = tmp_path_factory.mktemp("true-gap") / "gaps.jsonl"

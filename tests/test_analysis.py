@@ -245,7 +245,7 @@ def test_analyze_takes_keywords_only_and_names_the_argument_it_refuses():
 @pytest.mark.slow
 def test_write_removes_a_folder_it_created_when_a_figure_fails(small, tmp_path, mocker):
     results, _, _ = small
-    mocker.patch("zcam.recon.figures.figure_4", side_effect=KeyboardInterrupt)
+    mocker.patch("zcam.recon.analysis.figures.figure_4", side_effect=KeyboardInterrupt)
     with pytest.raises(KeyboardInterrupt):
         results.write(tmp_path / "new" / "out")
     assert not (tmp_path / "new" / "out").exists()
@@ -266,7 +266,7 @@ def test_parse_mask_names_the_mask_by_its_text():
 
 def test_importing_the_analysis_and_its_figures_does_not_import_matplotlib():
     code = (
-        "import sys\nimport zcam.recon.analysis, zcam.recon.figures\n"
+        "import sys\nimport zcam.recon.analysis, zcam.recon.analysis.figures\n"
         "print('matplotlib' in sys.modules)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

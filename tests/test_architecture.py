@@ -3,7 +3,8 @@
 - `import zcam` and `help(zcam)` show the API without importing the numerics;
 - `zcam --help` imports neither matplotlib nor scipy.signal;
 - the import-linter contracts in pyproject.toml hold, and a deliberate violation of the rule
-  (recon importing rig, sim importing the model) breaks them: the contracts can fail.
+  (recon importing rig, sim importing the model, two modules importing each other) breaks
+  them: the contracts can fail.
 """
 
 from __future__ import annotations
@@ -133,6 +134,9 @@ def test_the_import_contracts_hold(source_copy):
         ("sim/render.py", "import zcam.recon.kernel", "sim imports only config and recon.masks"),
         ("rig/storage/runs.py", "import zcam.rig.engine", "inside rig"),
         ("rig/workflows/demo.py", "import zcam.sim.truth", "rig reaches sim only"),
+        ("config/sim.py", "import zcam.config.profile", "no import cycles"),
+        ("rig/devices/factory.py", "import zcam.rig.devices.simulated", "no import cycles"),
+        ("recon/analysis/figures.py", "import zcam.recon.analysis.pipeline", "no import cycles"),
     ],
 )
 def test_a_deliberate_violation_breaks_a_contract(source_copy, tmp_path, module, line, contract):

@@ -86,7 +86,7 @@ class RecordingOpener:
 
     @contextlib.contextmanager
     def __call__(self, profile, home):
-        from zcam.rig.devices.factory import open_devices
+        from zcam.rig.devices.opener import open_devices
 
         self.calls += 1
         with open_devices(profile, home) as rig:

@@ -134,7 +134,7 @@ def test_analyze_out_that_is_a_file_is_refused(tmp_path, capsys):
 @pytest.mark.slow
 def test_analyze_interrupted_leaves_no_half_written_folder(tmp_path, capsys, mocker):
     # Ctrl-C mid-analysis, raised where the first figure would be written (no real signal).
-    mocker.patch("zcam.recon.figures.figure_4", side_effect=KeyboardInterrupt)
+    mocker.patch("zcam.recon.analysis.figures.figure_4", side_effect=KeyboardInterrupt)
     code = main(["analyze", "--mask", "pinhole", "--out", str(tmp_path / "an")])
     assert code == 130 and capsys.readouterr().err.strip().splitlines()[-1] == "zcam: interrupted"
     assert not (tmp_path / "an").exists()

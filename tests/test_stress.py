@@ -52,7 +52,7 @@ CHILD = textwrap.dedent(
     """
     import contextlib, json, math, os, random, sys, threading, time
     from zcam.config.profile import load_profile
-    from zcam.rig.devices.factory import Devices
+    from zcam.rig.devices.opener import Devices
     from zcam.rig.devices.simulated import open_sim_rig
     from zcam.rig.workflows.acquire import run_acquisition
     from zcam.sim.faults import Faults

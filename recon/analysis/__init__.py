@@ -11,11 +11,13 @@ Modules, each stating its conventions:
 - `continuous`: MTFs of the continuous kernel over the analysis band, where the tail laws
   MTF(ρ) ∝ ρ⁻² and MTF(f_z) ∝ f_z⁻¹ are measured, and the band's fit ranges.
 - `coverage`: the spectrum a subset of the stack's frames keeps (a static sensor's).
+- `mask_analysis`: `MaskAnalysis`, everything found for one mask.
 - `pipeline`: `analyze_kernel` (one kernel → `MaskAnalysis`) and `analyze` (masks and grids →
   `MaskAnalyses`, whose `summary` is analysis.json and whose `write` draws the figures).
+- `figures`: the paper's Fig. 3 and Fig. 4 for one mask, and the coverage figure (PNG).
 
 Everything listed in `__all__` is importable from here. Importing this package imports numpy
-and scipy but not matplotlib (`zcam.recon.figures` is imported by `MaskAnalyses.write`).
+and scipy but not matplotlib (`figures` imports it only when it draws).
 """
 
 from zcam.recon.analysis.butterfly import DC_BINS, MARGIN_BINS, butterfly_fraction
@@ -37,6 +39,7 @@ from zcam.recon.analysis.continuous import (
     tangent_angles,
 )
 from zcam.recon.analysis.coverage import frame_sets, spectrum_coverage
+from zcam.recon.analysis.mask_analysis import MaskAnalysis
 from zcam.recon.analysis.mtf import (
     SlopeFit,
     axial_fit_range,
@@ -48,7 +51,6 @@ from zcam.recon.analysis.mtf import (
 from zcam.recon.analysis.pipeline import (
     PAPER_MASKS,
     MaskAnalyses,
-    MaskAnalysis,
     analysis_grids,
     analyze,
     analyze_kernel,

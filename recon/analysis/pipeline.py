@@ -6,7 +6,7 @@ its marginal MTFs (`spectrum`, `mtf`), the Radon check at ρ0 (`radon`), the but
 does that for a list of masks on the grids of a profile (or given grids), adds the closed-form
 bounds (`zcam.recon.resolution`) and, on request, the spectrum coverage of frame subsets
 (`coverage`), and returns a `MaskAnalyses`; its `summary` is analysis.json, and `write` draws
-the figures (`zcam.recon.figures`, imported only then) and writes the file.
+the figures (`figures`, which imports matplotlib only when it draws) and writes the file.
 
 Masks are `Mask` objects or names as in `zcam.recon.masks.mask_from_name`, optionally with a
 pitch in mm: "mseq-2-4@0.1" (`parse_mask`). Without a profile the grids are the profile
@@ -30,9 +30,11 @@ import numpy as np
 
 from zcam.config.errors import InputError
 from zcam.recon import resolution
+from zcam.recon.analysis import figures
 from zcam.recon.analysis.butterfly import DC_BINS, MARGIN_BINS, butterfly_fraction
-from zcam.recon.analysis.continuous import AnalysisBand, analysis_band, continuous_curves
+from zcam.recon.analysis.continuous import analysis_band, continuous_curves
 from zcam.recon.analysis.coverage import frame_sets, spectrum_coverage
+from zcam.recon.analysis.mask_analysis import MaskAnalysis
 from zcam.recon.analysis.mtf import (
     axial_fit_range,
     axial_mtf,
@@ -46,8 +48,8 @@ from zcam.recon.analysis.radon import (
     default_angles,
     laplacian_radon,
 )
-from zcam.recon.analysis.spectrum import Spectrum, kernel_spectrum, polar_slice
-from zcam.recon.grids import Axis, KernelGrid, MeasurementGrid, SceneGrid
+from zcam.recon.analysis.spectrum import kernel_spectrum, polar_slice
+from zcam.recon.grids import KernelGrid, MeasurementGrid, SceneGrid
 from zcam.recon.kernel import kernel as build_kernel
 from zcam.recon.masks import Mask, mask_from_name, mask_from_settings
 
@@ -58,34 +60,6 @@ logger = logging.getLogger(__name__)
 
 PAPER_MASKS = ("pinhole", "stereo", "mseq-2-4@0.1", "mseq-2-8")
 """The masks of the paper's Fig. 3/4 (mseq-2-8 at its default pitch, 0.03 mm)."""
-
-
-@dataclass(frozen=True)
-class MaskAnalysis:
-    """Everything the figures and analysis.json need for one mask.
-
-    mask, grid: the mask and the kernel grid analysed. spectrum: |K| of the windowed kernel.
-    rho0: the radius (cycles per unit α) of the Radon check; psi: its angles (radians).
-    slice_measured, slice_predicted: |K^P(ρ0, ψ, f_z)| and the band-limited |r_ℓ ∗ h|, each
-    (len(psi), len(spectrum.f_z_mm)). radon_s, radon: r_ℓ(s, ψ) of the smoothed mask on the s
-    axis (mm), (len(psi), radon_s.count). numbers: the figures of the mask's entry in
-    analysis.json (without the bounds and coverage `analyze` adds). band: the continuous kernel's analysis band; lateral_curve (ρ, MTF(ρ)) and
-    axial_curve (f_z in mm, MTF(f_z)): its marginal MTFs, normalized at their first sample.
-    """
-
-    mask: Mask
-    grid: KernelGrid
-    spectrum: Spectrum
-    rho0: float
-    psi: np.ndarray
-    slice_measured: np.ndarray
-    slice_predicted: np.ndarray
-    radon_s: Axis
-    radon: np.ndarray
-    numbers: dict
-    band: AnalysisBand
-    lateral_curve: tuple[np.ndarray, np.ndarray]
-    axial_curve: tuple[np.ndarray, np.ndarray]
 
 
 def analyze_kernel(
@@ -213,7 +187,7 @@ def analysis_grids(profile: Profile) -> tuple[MeasurementGrid, SceneGrid]:
         plan.gap_far_mm,
         plan.n_positions,
         profile.sensor.pixel_pitch_mm,
-        tuple(profile.sensor.shape),
+        profile.sensor.shape,
     )
     scene = SceneGrid.for_measurement(
         measurement, profile.recon.depth_near_mm, profile.recon.depth_far_mm
@@ -270,7 +244,6 @@ class MaskAnalyses:
         A folder this call created is removed again when writing fails or is interrupted.
         """
         from zcam.config.files import write_json_atomic
-        from zcam.recon import figures
 
         folder = Path(folder)
         if folder.exists() and not folder.is_dir():

@@ -11,7 +11,8 @@ With `port = "sim"` the matching controller emulator (sim.grbl, sim.zaber) is st
 pseudo-terminal first and the real driver is pointed at its pty, so pyserial and the parsing
 code run exactly as on the bench. The result is then an `EmulatedStage`: the driver plus the
 emulator it owns (`stage.emulator`, whose `carriage_mm()` is the true carriage travel the
-virtual camera renders at), stopped when the stage is closed. The emulated controller takes
+virtual camera renders at), stopped when the stage is closed, which records the smallest true
+gap its carriage reached (`record_true_gap`). The emulated controller takes
 its rates, accelerations and steps per mm from the profile, its mechanics (steps error,
 backlash) from the sim truth and its faults from the profile's `[sim.stage_faults]` (unless
 the caller passes its own); `sim` is imported only inside these functions.
@@ -25,30 +26,18 @@ Stage that sends each request to the service.
 
 `open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open
 (`CAMERA_BACKENDS` maps each camera `kind` to the module and class of its driver, imported when
-the camera is opened, so that a stage command never loads OpenCV or numpy).
-
-`open_devices(profile, home)` is both together, connected and open, as the acquisition engine
-needs them, each the device its own block names: the stage of `[stage]` (the emulator for
-`port = "sim"`) and the camera of `[camera]`. The simulated rig (`zcam.rig.devices.simulated`)
-is the emulated stage with the virtual camera; `port = "sim"` with an OpenCV camera is the
-emulated stage with that camera, never the virtual one. A bench stage that needs homing is
-refused (`StageNotHomed`, naming `--home`) before the camera opens, unless `home` is set. The
-camera opens before the stage homes, and frames of another shape or bit depth than the
-profile's `[sensor]` are refused then (`check_camera_frames`), before anything moves. The
-virtual camera with an emulator served on a pty by `zcam sim serve` (another process) renders at
-the stage's read-back (that emulator has ideal mechanics), so a bench profile can be tried end
-to end on it; with a real stage it is refused (`check_sim_camera`).
+the camera is opened, so that a stage command never loads OpenCV or numpy). Both devices
+together, as the acquisition needs them, are `rig.devices.opener.open_devices`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import importlib
+import json
 import math
-from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager
-from dataclasses import dataclass
-from pathlib import Path
+import os
+import warnings
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypedDict
 
 from zcam.config.camera import CameraSettings
@@ -58,7 +47,6 @@ from zcam.config.stage import GrblStage, StageSettings, ZaberStage
 from zcam.rig.devices.grbl import GrblStageDriver
 from zcam.rig.devices.ownership import is_owned_port
 from zcam.rig.devices.service import OwnedStage, ServiceStage, service_stage
-from zcam.rig.devices.stage import Stage, check_sim_camera, not_homed
 from zcam.rig.devices.zaber import ZaberStageDriver
 
 if TYPE_CHECKING:
@@ -196,6 +184,29 @@ def grbl_emulator_settings(
     )
 
 
+TRUE_GAP_LOG_ENV = "ZCAM_SIM_TRUE_GAP_LOG"
+
+
+def record_true_gap(
+    stage: str, span_mm: tuple[float, float], true_gap_mm: Callable[[float], float]
+) -> float:
+    """The smallest true gap (mm) over the carriage span of a simulated stage (the gap is linear
+    in the carriage, so it is at one end), logged to `$ZCAM_SIM_TRUE_GAP_LOG` when set; a gap
+    ≤ 0 (the sensor at or past the mask) also warns."""
+    min_gap_mm = min(true_gap_mm(span_mm[0]), true_gap_mm(span_mm[1]))
+    if path := os.environ.get(TRUE_GAP_LOG_ENV):
+        record = {"stage": stage, "carriage_span_mm": list(span_mm), "min_true_gap_mm": min_gap_mm}
+        with open(path, "a", encoding="utf-8") as log_file:
+            log_file.write(json.dumps(record) + "\n")
+    if not min_gap_mm > 0:
+        warnings.warn(
+            f"{stage}: the simulated sensor reached a true gap of {min_gap_mm:.4f} mm (at or "
+            "past the mask)",
+            stacklevel=2,
+        )
+    return min_gap_mm
+
+
 class EmulatedStage:
     """A real stage driver connected to a controller emulator that it owns."""
 
@@ -252,14 +263,12 @@ class EmulatedStage:
 
     def close(self) -> None:
         """Close the driver, then stop the emulator and record the smallest true gap it saw
-        (`rig.devices.simulated.record_true_gap`). Safe to call twice."""
+        (`record_true_gap`). Safe to call twice."""
         try:
             self.driver.close()
         finally:
             self.emulator.stop()
             if self.true_gap_mm is not None:
-                from zcam.rig.devices.simulated import record_true_gap
-
                 gap_mm = self.true_gap_mm
                 self.true_gap_mm = None
                 record_true_gap(self.name, self.emulator.carriage_span_mm(), gap_mm)
@@ -287,63 +296,3 @@ def open_camera(source: Profile | CameraSettings) -> Camera:
     module, name = backend
     driver: Callable[[Any], Camera] = getattr(importlib.import_module(module), name)
     return driver(settings)
-
-
-@dataclass
-class Devices:
-    """A connected stage and an open camera; simulated rigs also write their truth."""
-
-    stage: Stage
-    camera: Camera
-    write_truth: Callable[[Path], object] | None = None
-
-
-DeviceOpener = Callable[[Profile, bool], AbstractContextManager[Devices]]
-"""(profile, home first) → a context holding the profile's devices, ready to move."""
-
-
-@contextlib.contextmanager
-def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
-    """The profile's stage and camera, each the device its own block names.
-
-    `port = "sim"` with the virtual camera is the simulated rig (`open_sim_rig`: the camera
-    renders the emulated carriage, imperfections included); with another camera it is the
-    emulated stage and that camera (a bench camera tried on a simulated stage). The virtual
-    camera on the pty of `zcam sim serve` renders at the stage's read-back. A simulated
-    controller loses its position whenever its port opens (as an Arduino does), so a simulated
-    stage is homed whenever its driver says it needs to be; a bench stage only when asked.
-    """
-    check_sim_camera(profile.camera.kind, profile.stage.port)
-    if profile.stage.is_sim and profile.camera.kind == "sim":
-        from zcam.rig.devices.simulated import open_sim_rig
-
-        with open_sim_rig(profile) as rig:
-            rig.start(home)
-            yield Devices(rig.stage, rig.camera, rig.write_truth)
-        return
-    from zcam.rig.devices.camera import check_camera_frames
-
-    stage = open_stage(profile)
-    camera: Camera | None = None
-    write_truth: Callable[[Path], object] | None = None
-    try:
-        stage.connect()
-        homing = home or (stage.needs_homing and profile.stage.is_sim)
-        if stage.needs_homing and not homing:
-            raise not_homed(stage.name)
-        if profile.camera.kind == "sim":
-            from zcam.rig.devices.simulated import camera_at_reading
-
-            camera, write_truth = camera_at_reading(profile, stage.position)
-        else:
-            camera = open_camera(profile)
-        camera.open()
-        check_camera_frames(camera, profile.sensor)
-        if homing:
-            stage.home()
-        yield Devices(stage, camera, write_truth)
-    finally:
-        if camera is not None:
-            with contextlib.suppress(Exception):
-                camera.close()
-        stage.close()

@@ -10,9 +10,10 @@ the profile, so plan estimates and driver timeouts describe the same machine. `t
 factory are the only places where `rig` reaches `sim`.
 
 The sensor must never reach the mask, and the simulator can tell: when a simulated stage closes,
-`record_true_gap` takes the range its true carriage covered and the smallest true gap over it,
-and appends that as one JSON line to the file named by `$ZCAM_SIM_TRUE_GAP_LOG` (if set); the
-test suite sets it for every test and fails any test whose true gap went ≤ 0.
+`record_true_gap` (rig.devices.factory, beside the emulated stage) takes the range its true
+carriage covered and the smallest true gap over it, and appends that as one JSON line to the
+file named by `$ZCAM_SIM_TRUE_GAP_LOG` (if set); the test suite sets it for every test and fails
+any test whose true gap went ≤ 0.
 """
 
 from __future__ import annotations
@@ -20,9 +21,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import json
-import os
-import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +31,13 @@ import numpy as np
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile
 from zcam.config.sim import SimSettings
-from zcam.rig.devices.factory import EmulatedStage, OpenedStage, open_stage, stage_driver
+from zcam.rig.devices.factory import (
+    EmulatedStage,
+    OpenedStage,
+    open_stage,
+    record_true_gap,
+    stage_driver,
+)
 from zcam.rig.errors import CameraTimeout
 from zcam.sim.faults import Faults
 from zcam.sim.grbl import GrblEmulator
@@ -42,28 +46,6 @@ from zcam.sim.zaber import ZaberEmulator
 
 if TYPE_CHECKING:
     from zcam.sim.camera import VirtualCamera
-
-TRUE_GAP_LOG_ENV = "ZCAM_SIM_TRUE_GAP_LOG"
-
-
-def record_true_gap(
-    stage: str, span_mm: tuple[float, float], true_gap_mm: Callable[[float], float]
-) -> float:
-    """The smallest true gap (mm) over the carriage span of a simulated stage (the gap is linear
-    in the carriage, so it is at one end), logged to `$ZCAM_SIM_TRUE_GAP_LOG` when set; a gap
-    ≤ 0 (the sensor at or past the mask) also warns."""
-    min_gap_mm = min(true_gap_mm(span_mm[0]), true_gap_mm(span_mm[1]))
-    if path := os.environ.get(TRUE_GAP_LOG_ENV):
-        record = {"stage": stage, "carriage_span_mm": list(span_mm), "min_true_gap_mm": min_gap_mm}
-        with open(path, "a", encoding="utf-8") as log_file:
-            log_file.write(json.dumps(record) + "\n")
-    if not min_gap_mm > 0:
-        warnings.warn(
-            f"{stage}: the simulated sensor reached a true gap of {min_gap_mm:.4f} mm (at or "
-            "past the mask)",
-            stacklevel=2,
-        )
-    return min_gap_mm
 
 
 def _frame_timeout() -> type[Exception]:

@@ -37,7 +37,7 @@ from zcam.config.errors import InputError
 from zcam.config.names import option
 from zcam.config.profile import Profile, load_profile
 from zcam.rig.devices.camera import Camera, check_camera_frames
-from zcam.rig.devices.factory import DeviceOpener, open_devices
+from zcam.rig.devices.opener import DeviceOpener, open_devices
 from zcam.rig.engine import Engine, FinishReason, FrameSink, RunState, RunStatus, StageSteps
 from zcam.rig.errors import AcquisitionStopped
 from zcam.rig.plan import checked_plan

@@ -15,13 +15,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from zcam.recon.analysis import mask_laplacian, rho_fz_map
+from zcam.recon.analysis.mask_analysis import MaskAnalysis
+from zcam.recon.analysis.radon import mask_laplacian
+from zcam.recon.analysis.spectrum import rho_fz_map
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
-
-    from zcam.recon.analysis import MaskAnalysis
 
 MAX_LAPLACIAN_PIXELS = 1024
 
