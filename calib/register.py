@@ -177,11 +177,6 @@ class Correlator:
         return (wrap_c + dx, wrap_r + dy), peak
 
 
-def cross_correlate(frame: np.ndarray, template: np.ndarray, valid: np.ndarray | None = None):
-    """Normalized, windowed, mean-subtracted circular cross-correlation (see `Correlator`)."""
-    return Correlator(frame, valid).correlate(template)
-
-
 def coarse_shift(
     frame: np.ndarray, template: np.ndarray, valid: np.ndarray | None = None
 ) -> tuple[tuple[float, float], float]:

@@ -69,6 +69,10 @@ def solver_choices() -> str:
 
 SolverName = Annotated[Text, AfterValidator(_known_solver)]
 """The name of a solver (`solver_names`)."""
+RegionPx = tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt]
+"""(x, y, width, height) in pixels of the full frame."""
+SceneMarginSetting = Literal["auto"] | NonNegativeInt
+"""Voxels per side, or "auto" (module docstring)."""
 
 
 class ReconSettings(Settings):
@@ -81,8 +85,8 @@ class ReconSettings(Settings):
     iterations: PositiveInt = 50
     tol: NonNegativeFloat = DEFAULT_TOL
     bin: PositiveInt = 1
-    roi: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = None
-    scene_margin: Literal["auto"] | NonNegativeInt = "auto"
+    roi: RegionPx | None = None
+    scene_margin: SceneMarginSetting = "auto"
 
     def lambda_for(self, solver: str | None = None) -> float:
         """The profile's `lambda_rel`, or the default of `solver` (the profile's solver if None)."""
@@ -119,18 +123,19 @@ class ReconOptions(Arguments):
     model: Literal["sensor", "resampled"] = "sensor"
     kernel: Literal["mask", "psf"] = "mask"
     planes: Text | list[NonNegativeInt] = Field(
-        "all", description="'all', 'farthest' or a list of frame indices"
+        default="all", description="'all', 'farthest' or a list of frame indices"
     )
     depth_range_mm: tuple[PositiveFloat, PositiveFloat] = Field(
-        (PROFILE_DEFAULTS.depth_near_mm, PROFILE_DEFAULTS.depth_far_mm),
+        default=(PROFILE_DEFAULTS.depth_near_mm, PROFILE_DEFAULTS.depth_far_mm),
         description="(near, far) depths in mm, 0 < near < far",
     )
     binning: PositiveInt = PROFILE_DEFAULTS.bin
-    roi_px: tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt] | None = Field(
-        PROFILE_DEFAULTS.roi, description="(x, y, width, height) in whole pixels"
+    roi_px: RegionPx | None = Field(
+        default=PROFILE_DEFAULTS.roi, description="(x, y, width, height) in whole pixels"
     )
-    scene_margin: Literal["auto"] | NonNegativeInt = Field(
-        PROFILE_DEFAULTS.scene_margin, description="'auto' or a whole number of voxels ≥ 0"
+    scene_margin: SceneMarginSetting = Field(
+        default=PROFILE_DEFAULTS.scene_margin,
+        description="'auto' or a whole number of voxels ≥ 0",
     )
 
     @classmethod

@@ -122,8 +122,10 @@ def locate_points(
             reports.append(PointReport(tuple(truth), None, (np.nan, np.nan, np.nan), 0, voxel_um))
             continue
         values = volume[region][tuple(candidates.T)]
-        best = tuple(int(v) for v in candidates[np.argmax(values)] + low)
-        offset = tuple(float(b - t) for b, t in zip(best, truth, strict=True))
+        best_z, best_y, best_x = (int(v) for v in candidates[np.argmax(values)] + low)
+        best = (best_z, best_y, best_x)
+        dz, dy, dx = (float(b - t) for b, t in zip(best, truth, strict=True))
+        offset = (dz, dy, dx)
         fwhm = axial_fwhm(volume, best)
         reports.append(PointReport(tuple(truth), best, offset, fwhm, voxel_um))
     return reports

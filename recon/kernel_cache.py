@@ -18,7 +18,7 @@ import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -145,7 +145,8 @@ def save(path: Path, values: np.ndarray) -> bool:
 def save_arrays(path: Path, arrays: dict[str, np.ndarray]) -> bool:
     """Keep `arrays` at `path` (.npz, uncompressed) within the cap; False if too large."""
     size = sum(array.nbytes for array in arrays.values())
-    return _keep(path, size, lambda stream: np.savez(stream, **arrays))
+    named: dict[str, Any] = dict(arrays)
+    return _keep(path, size, lambda stream: np.savez(stream, **named))
 
 
 def _keep(path: Path, size_bytes: int, write: Callable[[BinaryIO], object]) -> bool:

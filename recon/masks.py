@@ -251,7 +251,7 @@ def read_mask_image(path: Path) -> np.ndarray:
     if not path.exists():
         raise InputError(f"{path}: mask image not found")
     if path.suffix.lower() in (".tif", ".tiff"):
-        image = tifffile.imread(path)
+        image: np.ndarray | None = tifffile.imread(path)
     else:
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:

@@ -44,6 +44,7 @@ import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
+from typing import Any
 
 import numpy as np
 import scipy.fft
@@ -271,7 +272,7 @@ class LinearOperator(ABC):
             self._probe_image = image
         return self._fingerprint
 
-    def norm_estimate(self, **options: float) -> float:
+    def norm_estimate(self, **options: Any) -> float:
         """‖A‖ = √lipschitz()."""
         return math.sqrt(self.lipschitz(**options))
 
@@ -386,7 +387,7 @@ class ConvolutionOperator(LinearOperator):
         *,
         falloff: bool = True,
         workers: int | None = None,
-        **kernel_options: object,
+        **kernel_options: Any,
     ) -> ConvolutionOperator:
         """The operator of `recon.kernel.kernel(mask, measurement, scene, falloff=...)`."""
         values = build_kernel(mask, measurement, scene, falloff=falloff, **kernel_options)

@@ -36,7 +36,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.fft
@@ -161,7 +161,8 @@ def auto_scene_margin(
     at some gap: ⌈R·(1/D_min + 1/z_min)/δ⌉ (see the module docstring)."""
     reach = 1.0 / float(measurement.gaps_mm.min()) + 1.0 / depth_near_mm
     pitch = measurement.p_tilde_x.step
-    return tuple(math.ceil(r * reach / pitch - 1e-9) for r in open_half_extent_mm(mask))
+    rows, cols = (math.ceil(r * reach / pitch - 1e-9) for r in open_half_extent_mm(mask))
+    return rows, cols
 
 
 def margined_lateral_shape(
@@ -247,16 +248,6 @@ def plan_problem(
         len(geometry.gaps_mm),
         _grid_planes(grid, np.asarray(geometry.gaps_mm)[chosen]) if subset else None,
     )
-
-
-def window_stack(
-    frames: np.ndarray, geometry: StackGeometry, window: SensorWindow
-) -> tuple[np.ndarray, StackGeometry]:
-    """Full frames and their geometry → the windowed, binned frames and theirs (pitch n·Δp)."""
-    if window.is_identity:
-        return frames, geometry
-    shape = frames.shape[1:]
-    return window.apply(frames), window_geometry(geometry, shape, window)
 
 
 def window_geometry(
@@ -449,7 +440,7 @@ def solve_problem(
         raise InputError(f"solver: expected one of {', '.join(SOLVERS)}, got {solver!r}")
     if iterations < 1:
         raise InputError(f"iterations: expected ≥ 1, got {iterations}")
-    options = {"rank": rank} if solver == "fista" and rank is not None else {}
+    options: dict[str, Any] = {"rank": rank} if solver == "fista" and rank is not None else {}
     result = SOLVERS[solver](
         problem.operator,
         problem.data,

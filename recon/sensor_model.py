@@ -53,14 +53,14 @@ def footprint_weights(
     nodes, node_weights = np.polynomial.legendre.leggauss(QUADRATURE_NODES)
     points = centre[:, None] + nodes[None, :] * residual_width / 2
     base = np.floor(points).astype(np.int64)
-    rows, cols, values = [], [], []
+    row_parts, col_parts, value_parts = [], [], []
     for offset in range(-1, 3):
         sample = base + offset
         weight = keys_cubic(points - sample) * node_weights[None, :] / 2
-        rows.append(np.broadcast_to(np.arange(n_pixels)[:, None], sample.shape).ravel())
-        cols.append(sample.ravel())
-        values.append(weight.ravel())
-    rows, cols, values = (np.concatenate(a) for a in (rows, cols, values))
+        row_parts.append(np.broadcast_to(np.arange(n_pixels)[:, None], sample.shape).ravel())
+        col_parts.append(sample.ravel())
+        value_parts.append(weight.ravel())
+    rows, cols, values = (np.concatenate(a) for a in (row_parts, col_parts, value_parts))
     valid = (centre - width / 2 >= 1.0) & (centre + width / 2 <= axis.count - 2.0)
     keep = valid[rows] & (values != 0)
     matrix = scipy.sparse.csr_matrix(

@@ -509,7 +509,7 @@ class Fista(Method):
         if gradient_norm == 0.0:
             return ScalarMetric(1.0, self.prox)
         rayleigh = (_norm(self.misfit) / gradient_norm) ** 2
-        return ScalarMetric(max(rayleigh, np.finfo(np.float32).tiny), self.prox)
+        return ScalarMetric(max(rayleigh, float(np.finfo(np.float32).tiny)), self.prox)
 
     @property
     def volume(self) -> np.ndarray:

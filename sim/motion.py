@@ -40,8 +40,11 @@ def move_duration_s(distance_mm: float, max_speed_mm_s: float, accel_mm_s2: floa
 class Motion(Protocol):
     """A monotone motion of one coordinate in time."""
 
-    start_s: float
-    start_mm: float
+    @property
+    def start_s(self) -> float: ...
+
+    @property
+    def start_mm(self) -> float: ...
 
     @property
     def target_mm(self) -> float: ...

@@ -84,7 +84,7 @@ class SensorGeometry:
 
     @classmethod
     def from_settings(cls, settings: SensorSettings) -> SensorGeometry:
-        return cls(tuple(settings.shape), settings.pixel_pitch_mm)
+        return cls(settings.shape, settings.pixel_pitch_mm)
 
     def pixel_edges_mm(
         self, drift_px: tuple[float, float] = (0.0, 0.0)
@@ -105,7 +105,8 @@ class Cumulative:
         pitch_mm: float | tuple[float, float],
         centre_mm: tuple[float, float] = (0.0, 0.0),
     ) -> None:
-        self.pitch_x, self.pitch_y = (pitch_mm, pitch_mm) if np.isscalar(pitch_mm) else pitch_mm
+        pitch_x, pitch_y = pitch_mm if isinstance(pitch_mm, tuple) else (pitch_mm, pitch_mm)
+        self.pitch_x, self.pitch_y = float(pitch_x), float(pitch_y)
         self.cells = np.asarray(cells, dtype=np.float64)
         self.shape = cells.shape
         self.centre_mm = centre_mm
@@ -583,7 +584,9 @@ def _pixel_span(
     return slice(first, stop) if stop > first else None
 
 
-def _taps(edges: np.ndarray, s: float, offsets: np.ndarray, axis: CellAxis) -> Taps | None:
+def _taps(
+    edges: np.ndarray, s: float | np.ndarray, offsets: np.ndarray, axis: CellAxis
+) -> Taps | None:
     """For each offset and pixel between `edges`, the open cells its mapped interval overlaps."""
     position = (s * edges[None, :] + (1 - s) * offsets[:, None] - axis.centre_mm) / axis.pitch_mm
     position += axis.n_cells / 2
@@ -743,8 +746,9 @@ def _separable_varied(
 def _tilt_gap_mm(
     gap_mm: float, tilt: tuple[float, float], x_mm: np.ndarray | float, y_mm: np.ndarray | float
 ) -> np.ndarray:
-    """The gap D + tan_x·p_x + tan_y·p_y of a tilted sensor at (x, y) on it."""
-    return gap_mm + tilt[0] * x_mm + tilt[1] * y_mm
+    """The gap D + tan_x·p_x + tan_y·p_y of a tilted sensor at (x, y) on it (an array where x
+    or y is one)."""
+    return np.add(gap_mm + tilt[0] * x_mm, tilt[1] * y_mm)
 
 
 def _tilt_tiles(

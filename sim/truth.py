@@ -26,6 +26,7 @@ import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -132,7 +133,8 @@ class Truth:
             "leadscrew_phase_rad",
             "tilt",
         )
-        return cls(**{k: tuple(v) if k in tuples else v for k, v in record.items()})
+        fields: dict[str, Any] = {k: tuple(v) if k in tuples else v for k, v in record.items()}
+        return cls(**fields)
 
 
 def _smooth_drift(rng: np.random.Generator, peak_px: float, order: int) -> tuple[float, ...]:
@@ -142,6 +144,11 @@ def _smooth_drift(rng: np.random.Generator, peak_px: float, order: int) -> tuple
     values = sum(c * xi ** (k + 1) for k, c in enumerate(coefficients))
     scale = peak_px / np.max(np.abs(values)) if peak_px > 0 else 0.0
     return tuple(float(c * scale) for c in coefficients)
+
+
+def _pair(values: np.ndarray) -> tuple[float, float]:
+    first, second = values
+    return float(first), float(second)
 
 
 def truth_from_settings(
@@ -164,7 +171,7 @@ def truth_from_settings(
         drift_x_coefficients_px=_smooth_drift(rng, settings.drift_px, settings.drift_order),
         drift_y_coefficients_px=_smooth_drift(rng, settings.drift_px, settings.drift_order),
         leadscrew_px=(settings.leadscrew_px, settings.leadscrew_px),
-        leadscrew_phase_rad=tuple(float(p) for p in rng.uniform(0, 2 * math.pi, 2)),
+        leadscrew_phase_rad=_pair(rng.uniform(0, 2 * math.pi, 2)),
         lead_mm=settings.lead_mm,
         tilt=(settings.tilt * math.cos(tilt_angle), settings.tilt * math.sin(tilt_angle)),
         seed=seed,

@@ -177,11 +177,6 @@ def chunk_parts(kind: str, index: int, ndim_rest: int = 2) -> tuple[str, ...]:
     return (ARRAY_NAMES[kind], "c", str(index), *(["0"] * ndim_rest))
 
 
-def chunk_path(array_dir: Path, index: int, ndim_rest: int = 2) -> Path:
-    """File of plane `index` under Zarr v3's default chunk key encoding (c/index/0/0)."""
-    return array_dir.joinpath("c", str(index), *(["0"] * ndim_rest))
-
-
 # --- the journal -------------------------------------------------------------------------------
 
 
