@@ -14,7 +14,10 @@ spheres). Printed:
 - ratio (total − render) / minimum (target ≤ 1.05) and software overhead per frame,
   (total − render − minimum) / N (target ≤ 5 ms).
 
-    .venv/bin/python benchmarks/acquire.py [--scene points|profile] [--positions 64]
+With `--sink`, a frame sink (rig.engine) that reads every pixel of every frame (its mean) is
+attached, on the frame writer's thread: the figures then include what a sink costs the run.
+
+    .venv/bin/python benchmarks/acquire.py [--scene points|profile] [--positions 64] [--sink]
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 
 from zcam.config.profile import load_profile, validate_profile
 from zcam.rig.devices.simulated import open_sim_rig
-from zcam.rig.engine import RunState
+from zcam.rig.engine import RunState, RunStatus
 from zcam.rig.plan import checked_plan, estimate_duration_s, stage_move_time
 from zcam.rig.workflows.acquire import run_acquisition
 
@@ -42,10 +45,24 @@ def _profile(scene: str, positions: int):
     return validate_profile(data)
 
 
+class MeanSink:
+    """A frame sink that reads every pixel (the frame's mean) and counts the frames."""
+
+    def __init__(self) -> None:
+        self.means: list[float] = []
+
+    def frame(self, event, frame, metadata) -> None:
+        self.means.append(float(frame.mean()))
+
+    def finished(self, status: RunStatus) -> None:
+        pass
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", choices=["points", "profile"], default="points")
     parser.add_argument("--positions", type=int, default=64)
+    parser.add_argument("--sink", action="store_true", help="attach a frame sink")
     args = parser.parse_args()
     profile = _profile(args.scene, args.positions)
     measured = {"render_s": 0.0, "start_mm": 0.0, "captures": 0}
@@ -74,8 +91,13 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as folder:
         t0 = time.perf_counter()
+        sink = MeanSink()
         status = run_acquisition(
-            profile, Path(folder) / "run", devices=timed_devices, callbacks=(mark,)
+            profile,
+            Path(folder) / "run",
+            devices=timed_devices,
+            callbacks=(mark,),
+            sinks=(sink,) if args.sink else (),
         )
         wall_s = time.perf_counter() - t0
     if status.state is not RunState.COMPLETED:
@@ -87,7 +109,10 @@ def main() -> None:
     )
     render_s = measured["render_s"]
     n = len(events)
-    print(f"frames:                    {n} ({args.scene} scene, {measured['captures']} captures)")
+    told = f", a sink told of {len(sink.means)}" if args.sink else ""
+    print(
+        f"frames:                    {n} ({args.scene} scene, {measured['captures']} captures{told})"
+    )
     print(f"wall (setup, homing, run): {wall_s:.3f} s")
     print(f"total:                     {total_s:.3f} s")
     print(f"physical minimum:          {minimum_s:.3f} s")
