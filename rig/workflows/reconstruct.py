@@ -15,11 +15,12 @@ end plane (Δỹ 0.01 voxel against 1.01 resampled), at the same cost per iterat
 
 Before any frame is read, `prepare` resolves the options (a `config.recon.ReconOptions`, which
 `reconstruct`'s keywords, the command line's flags and a sweep's tasks are checked into once;
-the profile's `[recon]` supplies what is not given), applies the binning and region of interest (`recon.resample.SensorWindow`: the
-model uses the binned pitch) and plans the problem; its `estimate` gives the peak memory and
-time, which `reconstruct` logs and checks against the memory available (`check_memory` refuses
-with one line naming a binning that fits). `execute` then runs it. The Cartesian volume is
-resampled a few depth planes at a time, after the operator and the solver's buffers are gone.
+the profile's `[recon]` supplies what is not given), applies the binning and region of interest
+(`recon.resample.SensorWindow`: the model uses the binned pitch) and plans the problem; its
+`estimate` gives the peak memory and time, which `reconstruct` logs and checks against the
+memory available (`check_memory` refuses with one line naming a binning that fits). `execute`
+then runs it. The Cartesian volume is resampled a few depth planes at a time, after the operator
+and the solver's buffers are gone.
 
 A calibration belongs to its mask: one fitted on another mask than the run's is refused, naming
 both (`calib.record.check_fitted_mask`). A run whose gaps reach beyond the gaps the calibration
