@@ -125,7 +125,19 @@ def _resolved_against(folder: Path, path_text: str) -> str:
 
 @dataclass
 class Calibration:
-    """A calibration of the rig from a point-source stack (see the module docstring)."""
+    """A calibration of the rig from a point-source stack: per position k the stage reading
+    `stage_mm[k]`, true gap `gaps_mm[k]`, scale, drift (dx, dy) pixels, residual and flags, and
+    the smooth models fitted to them (`scale_model`: D = D0 + g·s; `drift_model`), with the
+    sensor's pixel pitch and frame shape (see the module docstring).
+
+    Get one with `zcam.calibrate(run, source_depth_mm=...)` from a point-source run,
+    `Calibration.read("calibration.json")` from a file, or `ideal_calibration` (exact gaps, no
+    drift; `zcam calibrate --ideal`). `write(path)` saves it (run paths relative to the file).
+
+    Main methods: `gap_mm_at(stage_mm)` and `drift_px_at(gap_mm)` evaluate the models where a
+    reconstruction needs them; `usable` marks the positions the models were fitted to;
+    `to_dict`/`from_dict` are the JSON form.
+    """
 
     stage_mm: np.ndarray
     gaps_mm: np.ndarray
@@ -237,6 +249,15 @@ class Calibration:
         ):
             where = f"{source}: models.drift"
             _number(_field(drift_model, key, object, where), f"{where}.{key}")
+        for key in ("gap_half_range_mm", "gap_per_stage_mm"):
+            value = drift_model[key]
+            _expect(value != 0, f"{source}: models.drift.{key}", "a non-zero number (mm)", value)
+        _expect(
+            scale["gap_per_stage_mm"] != 0,
+            f"{source}: models.scale.gap_per_stage_mm",
+            "a non-zero gain",
+            scale["gap_per_stage_mm"],
+        )
         inputs = data.get("inputs", {})
         _expect(isinstance(inputs, dict), f"{source}: inputs", "an object", inputs)
 

@@ -1,5 +1,6 @@
-"""The root of zcam's errors, and the one exception type for invalid input (profiles,
-arguments, files), on which the CLI exits 2.
+"""The root of zcam's errors, the one exception type for invalid input (profiles, arguments,
+files), on which the CLI exits 2, and `printable`, which escapes the control characters of a name
+before it is shown.
 
     ZcamError: every error zcam raises on purpose; its message is one line per problem
     ├── InputError (a ValueError): the user's input is invalid (exit 2)
@@ -17,3 +18,11 @@ class ZcamError(Exception):
 
 class InputError(ZcamError, ValueError):
     """Invalid input; the message is one line per problem, each naming the field or file."""
+
+
+def printable(text: str) -> str:
+    """`text` with its control characters (a newline, an escape sequence, a carriage return)
+    written as escapes (`\\n`, `\\x1b`), so that a name cannot forge or hide output."""
+    return "".join(
+        ch if ch.isprintable() else ch.encode("unicode_escape").decode("ascii") for ch in text
+    )

@@ -21,14 +21,20 @@ import contextlib
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Annotated, Any, Union
 
 import pydantic
-from pydantic import model_validator
+from pydantic import Field, model_validator
+from pydantic.fields import FieldInfo
 
 from zcam.config.arguments import as_path
 from zcam.config.base import Settings, Text
-from zcam.config.camera import CameraSettings, SimCamera
+from zcam.config.camera import (
+    CAMERA_BACKENDS,
+    CameraBlock,
+    SimCamera,
+    on_camera_registered,
+)
 from zcam.config.errors import InputError
 from zcam.config.messages import validation_lines
 from zcam.config.optics import GeometrySettings, MaskSettings, MSequenceMask, SensorSettings
@@ -41,6 +47,19 @@ from zcam.config.stage import (
     check_homing_geometry,
     default_sim_home_direction,
 )
+
+
+def camera_settings_type() -> Any:
+    """The `[camera]` block's type: the settings models of every registered camera backend,
+    told apart by `kind`."""
+    models = tuple(backend.settings for backend in CAMERA_BACKENDS.values())
+    return Annotated[Union[models], Field(discriminator="kind")]  # noqa: UP007
+
+
+if TYPE_CHECKING:
+    CameraSettings = CameraBlock
+else:
+    CameraSettings = camera_settings_type()
 
 PROFILE_DIR = Path(__file__).parent / "profiles"
 MAX_PROFILE_BYTES = 8 * 1024 * 1024
@@ -56,7 +75,20 @@ class ProfileError(InputError):
 
 
 class Profile(Settings):
-    """Every settings block of one rig."""
+    """Every settings block of one rig, validated: a frozen pydantic model.
+
+    Get one with `zcam.load_profile(name_or_path)` (a bundled profile such as ``"sim"``, or a
+    TOML file; every problem is one line of a `ProfileError`), or from a run: `Run.profile`
+    is the profile it was acquired with. `zcam config show NAME` prints one with its defaults.
+
+    Blocks: `mask` (pattern, cell pitch), `sensor` (pixel pitch, shape, bit depth), `geometry`
+    (the nominal gap at stage zero and gap per stage mm), `plan` (gap range, positions, spacing,
+    darks), `stage` (controller kind, port, soft limits, homing), `camera`, `sim` (the
+    simulated rig's scene, noise and imperfections; None on a bench) and `recon` (defaults of
+    `zcam.reconstruct`: depth range, solver, λ, iterations, binning, scene field).
+    `model_dump(mode="json")` is the form a run record keeps; `model_copy(update=...)` changes a
+    block (validated again by `validate_profile`).
+    """
 
     description: Text = ""
     mask: MaskSettings = MSequenceMask()
@@ -76,7 +108,36 @@ class Profile(Settings):
     @model_validator(mode="after")
     def _sensor_stays_behind_the_mask(self) -> Profile:
         check_homing_geometry(self.stage, self.geometry, self.plan)
+        if self.sim is not None:
+            error_mm, safe_mm = self.sim.truth.gap_error_mm, self.geometry.min_safe_gap_mm
+            if not error_mm < safe_mm:
+                raise ValueError(
+                    f"sim.truth.gap_error_mm: expected less than geometry.min_safe_gap_mm "
+                    f"({safe_mm} mm), the margin the soft limits keep from the mask, got "
+                    f"{error_mm} mm: the simulated sensor could reach the mask"
+                )
         return self
+
+    @model_validator(mode="after")
+    def _camera_fits_the_sensor(self) -> Profile:
+        self.camera.check_sensor(self.sensor)
+        return self
+
+    @property
+    def frame_pixel_pitch_mm(self) -> float:
+        """The pitch (mm) of the pixels the camera delivers: the sensor's, times its binning."""
+        return self.sensor.pixel_pitch_mm * self.camera.frame_binning()
+
+
+def _rebuild_camera_field() -> None:
+    """Accept a camera kind registered after this module was loaded (`register_camera`)."""
+    Profile.model_fields["camera"] = FieldInfo.from_annotated_attribute(
+        camera_settings_type(), SimCamera()
+    )
+    Profile.model_rebuild(force=True)
+
+
+on_camera_registered(_rebuild_camera_field)
 
 
 def bundled_profiles() -> list[str]:

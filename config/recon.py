@@ -19,8 +19,10 @@ default is 3e-4.
 relative over an iteration (recon.solvers), 0 to always run the budget. `bin` averages n × n
 pixels into one and `roi` = [x, y, width, height] (pixels of the full frame) crops to a region
 of interest first; the model then uses the binned pitch (recon.resample.SensorWindow).
-`scene_margin` widens the scene beyond the measurement laterally: voxels per side, or "auto" to
-hold every point whose shadow falls on the sensor at some gap (recon.reconstruct states the
+`scene_margin` widens the scene beyond the measurement laterally: voxels per side, "auto" (the
+default) for the field the measurement constrains well (every point whose shadow covers the
+measurement's centre at every gap), or "full" for every point whose shadow falls on the sensor
+at some gap, at several times the cost (recon.reconstruct and DESIGN.md §3 give the rule and the
 cost). `model` is the forward model the solver fits (recon.reconstruct.ModelPath), `kernel` the
 mask it is built from, `planes` the frames it uses (recon.reconstruct.plan_problem).
 """
@@ -37,6 +39,7 @@ from zcam.config.base import (
     NonNegativeInt,
     PositiveFloat,
     PositiveInt,
+    PositiveLength,
     Settings,
     Text,
 )
@@ -71,15 +74,15 @@ SolverName = Annotated[Text, AfterValidator(_known_solver)]
 """The name of a solver (`solver_names`)."""
 RegionPx = tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt]
 """(x, y, width, height) in pixels of the full frame."""
-SceneMarginSetting = Literal["auto"] | NonNegativeInt
-"""Voxels per side, or "auto" (module docstring)."""
+SceneMarginSetting = Literal["auto", "full"] | NonNegativeInt
+"""Voxels per side, "auto" or "full" (module docstring)."""
 
 
 class ReconSettings(Settings):
     """How to turn a stack into a volume: a profile's `[recon]` block."""
 
-    depth_near_mm: PositiveFloat = 5.0
-    depth_far_mm: PositiveFloat = 10.0
+    depth_near_mm: PositiveLength = 5.0
+    depth_far_mm: PositiveLength = 10.0
     solver: SolverName = "fista"
     lambda_rel: PositiveFloat | None = None
     iterations: PositiveInt = 50
@@ -125,7 +128,7 @@ class ReconOptions(Arguments):
     planes: Text | list[NonNegativeInt] = Field(
         default="all", description="'all', 'farthest' or a list of frame indices"
     )
-    depth_range_mm: tuple[PositiveFloat, PositiveFloat] = Field(
+    depth_range_mm: tuple[PositiveLength, PositiveLength] = Field(
         default=(PROFILE_DEFAULTS.depth_near_mm, PROFILE_DEFAULTS.depth_far_mm),
         description="(near, far) depths in mm, 0 < near < far",
     )
@@ -135,7 +138,7 @@ class ReconOptions(Arguments):
     )
     scene_margin: SceneMarginSetting = Field(
         default=PROFILE_DEFAULTS.scene_margin,
-        description="'auto' or a whole number of voxels ≥ 0",
+        description="'auto', 'full' or a whole number of voxels ≥ 0",
     )
 
     @classmethod

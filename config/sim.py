@@ -31,8 +31,10 @@ from zcam.config.base import (
     Int,
     NonNegativeFloat,
     NonNegativeInt,
+    NonNegativeLength,
     PositiveFloat,
     PositiveInt,
+    PositiveLength,
     ProfilePath,
     Settings,
     Text,
@@ -252,8 +254,9 @@ class StageFaults(Settings):
     default and means what the same field of `zcam.sim.faults.Faults` means: `drop_reply_to`,
     `corrupt_reply_to` (the byte `corrupt_byte` of that reply altered), `reply_delay_s` (every
     reply late by that many wall-clock seconds), `stall_on_move` (the Nth motion command stalls
-    after `stall_fraction` of its distance), `reset_at` (a power cycle on that command) and
-    `disconnect_after` (the cable pulled after that reply). `zcam sim serve --faults` takes the
+    after `stall_fraction` of its distance), `reset_at` (a power cycle on that command),
+    `reset_before` (a power cycle just before it, which then runs) and `disconnect_after` (the
+    cable pulled after that reply). `zcam sim serve --faults` takes the
     same keys as `KEY=VALUE,...`.
     """
 
@@ -264,6 +267,7 @@ class StageFaults(Settings):
     stall_on_move: PositiveInt | None = None
     stall_fraction: Annotated[PositiveFloat, Field(lt=1.0)] = 0.5
     reset_at: PositiveInt | None = None
+    reset_before: PositiveInt | None = None
     disconnect_after: PositiveInt | None = None
 
     @classmethod
@@ -315,13 +319,13 @@ class TruthSettings(Settings):
     each axis.
     """
 
-    gap_error_mm: NonNegativeFloat = 0.0
+    gap_error_mm: NonNegativeLength = 0.0
     steps_error_rel: Annotated[Finite, Field(gt=-0.5, lt=0.5)] = 0.0
-    backlash_mm: NonNegativeFloat = 0.0
+    backlash_mm: NonNegativeLength = 0.0
     drift_px: NonNegativeFloat = 0.0
     drift_order: Annotated[Int, Field(ge=1, le=5)] = 2
     leadscrew_px: NonNegativeFloat = 0.0
-    lead_mm: PositiveFloat = 1.0
+    lead_mm: PositiveLength = 1.0
     tilt: Annotated[Finite, Field(ge=0.0, le=0.1)] = 0.0
 
 

@@ -134,7 +134,10 @@ class Truth:
             "tilt",
         )
         fields: dict[str, Any] = {k: tuple(v) if k in tuples else v for k, v in record.items()}
-        return cls(**fields)
+        try:
+            return cls(**fields)
+        except TypeError as exc:
+            raise InputError(f"{path}: not a truth.json zcam wrote ({exc})") from None
 
 
 def _smooth_drift(rng: np.random.Generator, peak_px: float, order: int) -> tuple[float, ...]:

@@ -63,6 +63,16 @@ def test_the_readme_example_runs_and_finds_every_ball(readme_run):
     assert all(report.within(1.5, 2) for report in reports), reports
     calibration = zcam.Calibration.read(folder / "calibration.json")
     assert calibration.kind == "measured" and calibration.usable.all()
+    # Issue 24: the default scene is the well-constrained field, not the full one, and the
+    # figures know the simulated balls.
+    from zcam.config.recon import ReconOptions
+    from zcam.rig.workflows.reconstruct import prepare
+
+    inputs = (folder / "scene-run", folder / "calibration.json")
+    assert list(volume.model_volume.shape) == list(prepare(*inputs).plan.scene.shape)
+    full = prepare(*inputs, ReconOptions(scene_margin="full")).plan.scene.shape
+    assert np.prod(volume.model_volume.shape) * 4 < np.prod(full)
+    np.testing.assert_array_equal(volume.truth_mm, np.asarray(centres))
 
 
 def _site_with_pypi_namesakes(site: Path) -> str:
@@ -179,7 +189,7 @@ def test_open_volume_names_a_folder_that_is_not_one(tmp_path):
         ({"depth_range_mm": 5}, "depth_range_mm: expected (near, far) depths in mm"),
         ({"binning": 2.0}, "binning: expected an integer, got 2.0"),
         ({"roi_px": (0, 0, 8)}, "roi_px: expected (x, y, width, height) in whole pixels"),
-        ({"scene_margin": "wide"}, "scene_margin: expected 'auto' or a whole number"),
+        ({"scene_margin": "wide"}, "scene_margin: expected 'auto', 'full' or a whole number"),
         ({"planes": 3}, "planes: expected 'all', 'farthest' or a list of frame indices, got 3"),
         ({"progress": "yes"}, "progress: expected True or False, got 'yes'"),
         ({"allow_damaged": 1}, "allow_damaged: expected True or False, got 1"),
@@ -307,7 +317,7 @@ def test_messages_to_a_python_caller_name_parameters_not_flags(tmp_path):
     with pytest.raises(zcam.InputError) as taken:
         zcam.acquire("sim", run_dir)
     assert "choose a new out or add resume=True" in str(taken.value)
-    (run_dir / "frames.zarr" / "c" / "2" / "0" / "0").unlink()
+    (run_dir / "frames.zarr" / "0" / "c" / "2" / "0" / "0").unlink()
     with pytest.raises(zcam.InputError) as damaged:
         zcam.reconstruct(run_dir, calibration, iterations=1, progress=False)
     assert "frame 2 (missing chunk" in str(damaged.value)

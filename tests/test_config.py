@@ -53,7 +53,7 @@ def test_issue_example_line_for_reversed_soft_limits():
         ),
         (
             "[sensor]\npixel_pitch_mm = -1\n",
-            "rig.toml: sensor.pixel_pitch_mm: expected greater than 0, got -1",
+            "rig.toml: sensor.pixel_pitch_mm: expected at least 0.0001, got -1",
         ),
         ('[mask]\nkind = "mura"\nsize = 8\n', "rig.toml: mask.size: expected a prime"),
         (
@@ -134,6 +134,20 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     "FileScene": {"path": "/scenes/scene.toml"},
     "SceneFile": {"objects": [{"kind": "points"}]},
     "OpenCVCamera": {"gain": 1.0, "frame_shape": [10, 20]},
+    "BaslerCamera": {
+        "serial_number": "40012345",
+        "user_name": "rig",
+        "pixel_format": "Mono12",
+        "gain_db": 1.0,
+        "black_level": 2.0,
+        "roi_px": [0, 0, 64, 48],
+        "emulator_images": "/frames",
+    },
+    "MicroManagerCamera": {
+        "config_file": "/mm/rig.cfg",
+        "micromanager_path": "/mm",
+        "device": "Camera",
+    },
     "GrblStage": {
         "steps_per_mm": 800.0,
         "home_position_mm": 12.0,
@@ -153,6 +167,7 @@ EXAMPLES: dict[str, dict[str, Any]] = {
         "stall_on_move": 3,
         "reset_at": 4,
         "disconnect_after": 5,
+        "reset_before": 6,
     },
     "Profile": {"sim": {}},
 }

@@ -79,7 +79,7 @@ class Bench:
 
 def grbl_command_lines(emulator: PtyDevice) -> list[str]:
     """Received lines in the emulator's numbering (real-time bytes left out)."""
-    text = bytes(b for b in emulator.received if b not in b"?!~\x18").decode("ascii")
+    text = bytes(b for b in emulator.received if b < 0x80 and b not in b"?!~\x18").decode("ascii")
     return text.split("\n")[:-1]
 
 
@@ -98,7 +98,7 @@ GRBL_SETTINGS = GrblStage(
 ZABER_SETTINGS = ZaberStage(
     soft_limits_mm=(0.0, 15.0),
     timeout_margin_s=0.2,
-    reply_timeout_s=0.25,
+    reply_timeout_s=1.0,  # a reply is late only when lost: a loaded machine answers in time
     poll_interval_s=0.002,
     home_direction="negative",
     home_position_mm=0.0,

@@ -25,7 +25,7 @@ import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any, NoReturn
 
-from zcam.config.errors import InputError, ZcamError
+from zcam.config.errors import InputError, ZcamError, printable
 from zcam.config.files import software_version
 from zcam.config.names import command_line_names
 from zcam.rig.errors import AcquisitionStopped, ExitCode, PortBusy, exit_code
@@ -36,6 +36,7 @@ COMMANDS = (
     "plan",
     "acquire",
     "stage",
+    "live",
     "inspect",
     "export",
     "importing",
@@ -56,6 +57,7 @@ FLAGS = {
     "lambda_rel": "--lambda",
     "gaps_mm_file": "--gaps-mm",
     "mask_cells_file": "--mask-cells",
+    "useq_file": "--useq",
 }
 """The Python parameters whose flag is not `--` and the name with dashes
 (`zcam.config.names.command_line_names`)."""
@@ -153,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
 def say(message: str) -> None:
     """One problem or note for the user: each line on stderr, prefixed `zcam: `."""
     for line in str(message).splitlines() or [""]:
-        print(f"zcam: {line}", file=sys.stderr)
+        print(f"zcam: {printable(line)}", file=sys.stderr)
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:

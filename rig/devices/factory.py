@@ -24,10 +24,11 @@ a control socket through which `zcam stage PROFILE stop` reaches it. When the po
 the port-owning service (`zcam stage PROFILE serve`), it returns a `ServiceStage` instead, a
 Stage that sends each request to the service.
 
-`open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open
-(`CAMERA_BACKENDS` maps each camera `kind` to the module and class of its driver, imported when
-the camera is opened, so that a stage command never loads OpenCV or numpy). Both devices
-together, as the acquisition needs them, are `rig.devices.opener.open_devices`.
+`open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open: the
+driver that the block's registered backend names (`config.camera.CAMERA_BACKENDS`, which maps
+each camera `kind` to its settings model and the module and class of its driver), imported when
+the camera is opened, so that a stage command never loads OpenCV, numpy or a camera SDK. Both
+devices together, as the acquisition needs them, are `rig.devices.opener.open_devices`.
 """
 
 from __future__ import annotations
@@ -40,14 +41,16 @@ import warnings
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypedDict
 
-from zcam.config.camera import CameraSettings
+from zcam.config.camera import CameraBlock, camera_backend
 from zcam.config.errors import InputError
+from zcam.config.optics import SensorSettings
 from zcam.config.profile import Profile
 from zcam.config.stage import GrblStage, StageSettings, ZaberStage
 from zcam.rig.devices.grbl import GrblStageDriver
 from zcam.rig.devices.ownership import is_owned_port
 from zcam.rig.devices.service import OwnedStage, ServiceStage, service_stage
 from zcam.rig.devices.zaber import ZaberStageDriver
+from zcam.rig.errors import CameraError
 
 if TYPE_CHECKING:
     from zcam.rig.devices.camera import Camera
@@ -118,25 +121,33 @@ def _start_emulator(
         "steps_error_rel": truth.steps_error_rel if truth is not None else 0.0,
         "backlash_mm": truth.backlash_mm if truth is not None else 0.0,
     }
+    emulator = stage_emulator(settings, faults, **mechanics)
+    emulator.start()
+    return emulator
+
+
+def stage_emulator(
+    settings: StageSettings, faults: Faults | None = None, **extra: Any
+) -> GrblEmulator | ZaberEmulator:
+    """The controller a stage block describes, as an emulator (not started): GRBL with
+    `grbl_emulator_settings`, a Zaber with the block's address, resolution and rates and a
+    travel that covers the soft limits; `extra` goes to the emulator's settings (time scale,
+    mechanics, `auto_reset`). What `port = "sim"` and `zcam sim serve --profile` start."""
     if isinstance(settings, GrblStage):
         from zcam.sim.grbl import GrblEmulator
 
-        grbl_config = grbl_emulator_settings(settings, **mechanics)
-        emulator: GrblEmulator | ZaberEmulator = GrblEmulator(grbl_config, faults)
-    else:
-        from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
+        return GrblEmulator(grbl_emulator_settings(settings, **extra), faults)
+    from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
 
-        zaber_config = ZaberEmulatorSettings(
-            address=settings.address,
-            microstep_mm=1.0 / settings.microsteps_per_mm,
-            max_speed_mm_s=settings.max_speed_mm_s,
-            accel_mm_s2=settings.accel_mm_s2,
-            travel_mm=max(20.0, settings.soft_limits_mm[1] + 1.0),
-            **mechanics,
-        )
-        emulator = ZaberEmulator(zaber_config, faults)
-    emulator.start()
-    return emulator
+    zaber_config = ZaberEmulatorSettings(
+        address=settings.address,
+        microstep_mm=1.0 / settings.microsteps_per_mm,
+        max_speed_mm_s=settings.max_speed_mm_s,
+        accel_mm_s2=settings.accel_mm_s2,
+        travel_mm=max(20.0, settings.soft_limits_mm[1] + 1.0),
+        **extra,
+    )
+    return ZaberEmulator(zaber_config, faults)
 
 
 SIM_GRBL_SETTINGS: dict[int, float] = {20: 1.0, 21: 1.0, 22: 1.0}
@@ -155,16 +166,19 @@ def grbl_emulator_settings(
     (`SIM_GRBL_SETTINGS`), the block's rates, steps per mm, homing direction and pull-off, a
     travel (`$13x`) whose workspace covers the soft limits, then the block's own
     `controller_settings`. Homing leaves the motor at the home reading scaled by the steps
-    error, so the carriage is at 0 at stage reading 0 (where sim.truth's D0 is the gap).
-    `extra` goes to `GrblEmulatorSettings` (`auto_reset`, `boot_s`, …)."""
+    error, so the carriage is at 0 at stage reading 0 (where sim.truth's D0 is the gap); a
+    stage without homing (`homing = "none"`, no soft limits either) powers up with the carriage
+    there. `extra` goes to `GrblEmulatorSettings` (`auto_reset`, `boot_s`, …)."""
     from zcam.sim.grbl import GrblEmulatorSettings
 
     axis = settings.axis_index
     low, high = settings.soft_limits_mm
     far_mm = low if settings.home_sign > 0 else high
     travel_mm = max(20.0, math.ceil(abs(settings.switch_reading_mm - far_mm)) + 1.0)
+    if not settings.homes:
+        extra.setdefault("power_on_carriage_mm", 0.0)
     overrides = (
-        SIM_GRBL_SETTINGS
+        (SIM_GRBL_SETTINGS if settings.homes else {21: 1.0})
         | {
             110 + axis: settings.max_speed_mm_s * 60.0,
             120 + axis: settings.accel_mm_s2,
@@ -279,20 +293,32 @@ OpenedStage = StageDriver | EmulatedStage | OwnedStage | ServiceStage
 service's client, or a driver with its emulator; a context manager."""
 
 
-CAMERA_BACKENDS: dict[str, tuple[str, str]] = {
-    "opencv": ("zcam.rig.devices.opencv_camera", "OpenCVCameraDriver"),
-}
-
-
-def open_camera(source: Profile | CameraSettings) -> Camera:
-    """The camera of a profile (or of a camera block), not yet open."""
-    settings = source.camera if isinstance(source, Profile) else source
-    backend = CAMERA_BACKENDS.get(settings.kind)
-    if backend is None:
+def open_camera(source: Profile | CameraBlock, sensor: SensorSettings | None = None) -> Camera:
+    """The camera of a profile (or of a camera block, with `sensor` or the default sensor
+    block), not yet open: the driver its registered backend names (`config.camera`), imported
+    now. A backend whose SDK is not installed is a `CameraError` naming the extra to install."""
+    if isinstance(source, Profile):
+        settings, sensor = source.camera, source.sensor
+    else:
+        settings = source
+    backend = camera_backend(settings.kind)
+    if backend.driver is None:
         raise InputError(
-            f"camera.kind: {settings.kind!r} has no backend here; the virtual camera is wired "
-            "in by the simulated rig"
+            f"camera.kind: {settings.kind!r} renders at an emulated stage's position; the "
+            "simulated rig opens it (stage.port = 'sim', or the pty of zcam sim serve)"
         )
-    module, name = backend
-    driver: Callable[[Any], Camera] = getattr(importlib.import_module(module), name)
-    return driver(settings)
+    module_name, _, class_name = backend.driver.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if backend.sdk is None or missing != backend.sdk.split(".")[0]:
+            raise
+        raise CameraError(
+            f"camera.kind {settings.kind!r}",
+            "open",
+            detail=f"needs {backend.sdk}, which is not installed here: "
+            f"pip install 'zcam[{backend.extra}]'",
+        ) from None
+    driver: Callable[[Any, SensorSettings], Camera] = getattr(module, class_name)
+    return driver(settings, sensor if sensor is not None else SensorSettings())

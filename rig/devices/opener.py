@@ -25,11 +25,12 @@ from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 
+from zcam.config.camera import camera_backend
 from zcam.config.profile import Profile
 from zcam.rig.devices.camera import Camera, check_camera_frames
 from zcam.rig.devices.factory import open_camera, open_stage
 from zcam.rig.devices.simulated import camera_at_reading, open_sim_rig
-from zcam.rig.devices.stage import Stage, check_sim_camera, not_homed
+from zcam.rig.devices.stage import Stage, check_acquire_reference, check_sim_camera, not_homed
 
 
 @dataclass
@@ -57,7 +58,9 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
     stage is homed whenever its driver says it needs to be; a bench stage only when asked.
     """
     check_sim_camera(profile.camera.kind, profile.stage.port)
-    if profile.stage.is_sim and profile.camera.kind == "sim":
+    check_acquire_reference(profile.stage)
+    renders_at_stage = camera_backend(profile.camera.kind).renders_at_stage
+    if profile.stage.is_sim and renders_at_stage:
         with open_sim_rig(profile) as rig:
             rig.start(home)
             yield Devices(rig.stage, rig.camera, rig.write_truth)
@@ -69,8 +72,8 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
         stage.connect()
         homing = home or (stage.needs_homing and profile.stage.is_sim)
         if stage.needs_homing and not homing:
-            raise not_homed(stage.name)
-        if profile.camera.kind == "sim":
+            raise not_homed(stage, profile.stage)
+        if renders_at_stage:
             camera, write_truth = camera_at_reading(profile, stage.position)
         else:
             camera = open_camera(profile)

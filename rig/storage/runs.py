@@ -4,10 +4,15 @@
       run.json        the run record: schema_version, software version, the validated profile,
                       the expanded plan, array layout, firmware, sessions, status; replaced
                       atomically (write a temporary file, fsync, os.replace, fsync the folder)
-      frames.zarr/    Zarr v3 array (N, H, W), chunks (1, H, W), the frames' own dtype;
-                      slot k holds plan frame k (ascending gap); napari and dask open it directly.
+      frames.zarr/    an OME-Zarr 0.5 image (a Zarr v3 group; napari-ome-zarr and other NGFF
+                      readers open it, `ome_metadata`): its `ome` attributes give the axes
+                      (frame: the slot, y and x: space in millimetres), their scale and
+                      translation (pixel pitch; the optical axis at 0), and one dataset:
+        0/            the Zarr v3 array (N, H, W), chunks (1, H, W), the frames' own dtype,
+                      dimension names (frame, y, x); slot k holds plan frame k (ascending gap);
+                      dask opens it directly (`da.from_zarr("RUN/frames.zarr/0")`).
                       Chunks are uncompressed (the `bytes` codec, little-endian): the writer puts
-                      a frame's chunk file (c/k/0/0) on disk itself, exactly the bytes its
+                      a frame's chunk file (0/c/k/0/0) on disk itself, exactly the bytes its
                       checksum covers, and fsyncs it with its new folders
                       Its Zarr attributes describe it for napari and dask (`array_attributes`):
                       `pixel_pitch_mm`, `units`, a `scale` per axis (z in frames, y and x in mm),
@@ -19,6 +24,11 @@
                       chunk file has been fsync'd; `saturated_px` counts its pixels at or above
                       the sensor's full scale, 2^bit_depth − 1
       .lock           flock'd by the one process writing the run
+
+Record schema 2 is this layout. A schema 1 run (written before issue 24) has the bare arrays at
+frames.zarr/ and darks.zarr/ themselves (chunks frames.zarr/c/k/0/0), no OME metadata; it opens,
+verifies and resumes as it is, in its own layout (`array_parts` gives an array's place from the
+record's schema version, never from a path the record states).
 
 A new run folder is built as a hidden sibling (`.RUN.new-…`) and renamed to RUN once its record
 is on disk, so a kill at any moment leaves either no RUN or a RUN with its run.json. A folder
@@ -49,14 +59,12 @@ its lock was stopped without being able to say so (killed, or its last record wr
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
 import math
 import os
 import queue
-import secrets
 import shutil
 import threading
 import time
@@ -81,17 +89,19 @@ from zcam.rig.errors import DamagedRun, InvalidFrame, StorageError
 from zcam.rig.plan import CheckedPlan, Event
 from zcam.rig.storage.folder import LOCK_NAME, Folder, lock_held, refuse_links
 from zcam.rig.storage.limits import check_claim
+from zcam.rig.storage.outputs import remove_stale_staging, staging_name
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: each array is dataset "0" of an OME-Zarr image group; 1: the arrays are bare (read still)."""
+BARE_ARRAYS_SCHEMA = 1
+IMAGE_DATASET = "0"
+"""The array's path inside its OME-Zarr image group (record schema 2)."""
 RECORD_NAME = "run.json"
 JOURNAL_NAME = "journal.jsonl"
 TRUTH_NAME = "truth.json"
 ARRAY_NAMES = {"frame": "frames.zarr", "dark": "darks.zarr"}
-STAGING_MARK = ".new-"
-STALE_STAGING_S = 60.0
-"""A staging folder this old, whose lock nobody holds, was left by a kill and is removed."""
 LEFTOVER_MEMBERS = frozenset({*ARRAY_NAMES.values(), LOCK_NAME, f".{RECORD_NAME}.tmp"})
 """What a folder left by a start killed before its run.json may hold (see `leftover_folder`)."""
 _HEX_DIGITS = frozenset("0123456789abcdef")
@@ -172,9 +182,18 @@ def _raw_chunks(array: zarr.Array) -> bool:
     )
 
 
-def chunk_parts(kind: str, index: int, ndim_rest: int = 2) -> tuple[str, ...]:
-    """Path of plane `index`'s chunk inside the run folder (Zarr v3's default c/index/0/0)."""
-    return (ARRAY_NAMES[kind], "c", str(index), *(["0"] * ndim_rest))
+def array_parts(record: dict[str, Any], kind: str) -> tuple[str, ...]:
+    """Where the `kind` array lies in the run folder, by the record's schema version:
+    frames.zarr/0 (schema 2: dataset "0" of an OME-Zarr image), frames.zarr (schema 1)."""
+    if record.get("schema_version") == BARE_ARRAYS_SCHEMA:
+        return (ARRAY_NAMES[kind],)
+    return (ARRAY_NAMES[kind], IMAGE_DATASET)
+
+
+def chunk_parts(array: tuple[str, ...], index: int, ndim_rest: int = 2) -> tuple[str, ...]:
+    """Path of plane `index`'s chunk inside the run folder, for the array at `array`
+    (`array_parts`): Zarr v3's default chunk key encoding, <array>/c/index/0/0."""
+    return (*array, "c", str(index), *(["0"] * ndim_rest))
 
 
 # --- the journal -------------------------------------------------------------------------------
@@ -328,6 +347,30 @@ def _read_json_member(folder: Folder, name: str, what: str) -> Any:
         raise InputError(f"{path}: cannot read the {what} ({exc})") from None
 
 
+def check_truth(run_dir: Path) -> None:
+    """Refuse a run whose truth.json (the simulated rig's, when there is one) is not what the
+    simulator writes: an object of schema 1 or 2 whose values are finite numbers or lists of
+    them."""
+    path = Path(run_dir) / TRUTH_NAME
+    with Folder(run_dir) as folder:
+        if not folder.exists((TRUTH_NAME,)):
+            return
+        truth = _read_json_member(folder, TRUTH_NAME, "simulator's truth")
+    _expect(truth, isinstance(truth, dict), str(path), "the simulator's truth (a JSON object)")
+    schema = truth.get("schema")
+    _expect(schema, schema in (1, 2) and type(schema) is int, f"{path}: schema", "1 or 2")
+    for key in ("gap_at_stage_zero_mm", "gap_per_stage_mm"):
+        _expect(truth.get(key), key in truth, f"{path}: {key}", "a number (mm)")
+    for key, value in truth.items():
+        values = value if isinstance(value, list) else [value]
+        _expect(
+            value,
+            all(_is_finite_number(v) for v in values),
+            f"{path}: {key}",
+            "a finite number or a list of them",
+        )
+
+
 def read_record(run_dir: Path) -> dict[str, Any]:
     """The run record, refusing a folder that is not a run, a newer schema or a bad structure."""
     run_dir = Path(run_dir)
@@ -347,11 +390,14 @@ def read_record(run_dir: Path) -> dict[str, Any]:
     return check_record(record, run_dir / RECORD_NAME)
 
 
-def _open_array(run_dir: Path, kind: str, mode: str, layout: dict[str, Any]) -> zarr.Array:
-    """The run's array of `kind`, refusing one that does not match the record's layout."""
-    where = run_dir / ARRAY_NAMES[kind] / "zarr.json"
+def _open_array(run_dir: Path, record: dict[str, Any], kind: str, mode: str) -> zarr.Array:
+    """The run's array of `kind` (at `array_parts`), refusing one that does not match the
+    record's layout."""
+    layout = record["arrays"][kind]
+    location = run_dir.joinpath(*array_parts(record, kind))
+    where = location / "zarr.json"
     try:
-        array = zarr.open_array(str(run_dir / ARRAY_NAMES[kind]), mode=mode)
+        array = zarr.open_array(str(location), mode=mode)
     except (Exception, RecursionError) as exc:
         raise InputError(f"{where}: cannot open the {kind} array ({exc})") from None
     shape, dtype = tuple(layout["shape"]), np.dtype(layout["dtype"])
@@ -404,7 +450,21 @@ def describe_damage(damage: list[Damage], limit: int = 4) -> str:
 
 @dataclass
 class Run:
-    """A run folder opened for reading (`open_run`)."""
+    """A run folder opened for reading: its record, journal, arrays and profile.
+
+    Get one with `zcam.open_run(path)`, or as `zcam.acquire` and `zcam.import_stack` return it.
+    It holds `record` (run.json: schema version, plan, status, sessions), `journal` (the last
+    line of each slot: index, gap, stage reading, checksum), `frames` and `darks` (the Zarr
+    arrays, opened read-only) and `profile` (validated again).
+
+    Main methods: `completed()` stacks the finished frames in slot order (`completed("dark")`
+    the darks), each checked against its checksum; `verified(allow_damaged=False)` checks every
+    planned frame and returns the run (refusing a damaged one with `DamagedRun`, or leaving
+    its bad frames out, listed in `skipped`); `verify()` lists problems without raising;
+    `missing()` the planned frames never taken. `gaps_mm`, `stage_mm` and `readback_mm` give
+    each completed frame's planned gap, stage reading and read-back; `status` is run.json's,
+    or "interrupted" for a run killed while acquiring.
+    """
 
     path: Path
     record: dict[str, Any]
@@ -494,7 +554,7 @@ class Run:
         """Read the frame of a journal line into `out`; the reason it is unusable, or None."""
         kind, index = entry["kind"], int(entry["index"])
         array = self.array(kind)
-        parts = chunk_parts(kind, index, array.ndim - 1)
+        parts = chunk_parts(array_parts(self.record, kind), index, array.ndim - 1)
         name = "/".join(parts)
         try:
             if _raw_chunks(array):
@@ -665,16 +725,17 @@ def open_run(path: str | Path) -> Run:
     record = read_record(run_dir)
     refuse_links(run_dir)
     profile = validate_profile(record["profile"], source=f"{run_dir / RECORD_NAME}: profile")
+    check_truth(run_dir)
     entries, torn = _read_run_journal(run_dir, record)
     by_slot = latest_by_slot(entries)
     order = sorted(by_slot, key=lambda slot: (slot[0] != "frame", slot[1]))
     arrays = record["arrays"]
-    darks = _open_array(run_dir, "dark", "r", arrays["dark"]) if arrays.get("dark") else None
+    darks = _open_array(run_dir, record, "dark", "r") if arrays.get("dark") else None
     return Run(
         run_dir,
         record,
         [by_slot[s] for s in order],
-        _open_array(run_dir, "frame", "r", arrays["frame"]),
+        _open_array(run_dir, record, "frame", "r"),
         darks,
         profile,
         journal_torn=torn,
@@ -698,8 +759,9 @@ def leftover_folder(path: Path) -> bool:
         folder = path / name
         if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
             return False
+        chunks = (folder / "c", folder / IMAGE_DATASET / "c")  # schema 1, schema 2
         if folder.is_dir() and any(
-            p.is_file() or p.is_symlink() for p in (folder / "c").rglob("*")
+            p.is_file() or p.is_symlink() for c in chunks for p in c.rglob("*")
         ):
             return False
     return True
@@ -733,7 +795,8 @@ def check_new_run_folder(path: Path) -> None:
         raise InputError(f"{path}: parent folder {parent} does not exist")
     if not parent.is_dir():
         raise InputError(f"{path}: {parent} is not a folder")
-    probe = parent / f".{path.name}{STAGING_MARK}probe-{secrets.token_hex(4)}"
+    remove_stale_staging(path, keep=lock_held)
+    probe = parent / staging_name(path, "probe")
     try:
         os.mkdir(probe)
         os.rmdir(probe)
@@ -743,24 +806,10 @@ def check_new_run_folder(path: Path) -> None:
         ) from None
 
 
-def _remove_stale_staging(path: Path) -> None:
-    """Remove staging folders of `path` left by killed starts (old, and not locked)."""
-    parent = path.absolute().parent
-    prefix = f".{path.name}{STAGING_MARK}"
-    with contextlib.suppress(OSError):
-        for candidate in parent.iterdir():
-            if not candidate.name.startswith(prefix) or candidate.is_symlink():
-                continue
-            age_s = time.time() - candidate.lstat().st_mtime
-            if candidate.is_dir() and age_s > STALE_STAGING_S and not lock_held(candidate):
-                log.info("removing %s, left by a start that was killed", candidate)
-                shutil.rmtree(candidate, ignore_errors=True)
-
-
 def _make_staging(path: Path) -> Path:
     parent = path.absolute().parent
     while True:
-        staging = parent / f".{path.name}{STAGING_MARK}{secrets.token_hex(4)}"
+        staging = parent / staging_name(path)
         try:
             os.mkdir(staging)
         except FileExistsError:
@@ -779,6 +828,21 @@ def _make_staging(path: Path) -> Path:
 
 def _storage_error(path: Path, action: str, exc: OSError) -> StorageError:
     return StorageError(str(path), action, detail=exc.strerror or str(exc))
+
+
+def _started_with(recorded: dict[str, Any], profile: Profile) -> bool:
+    """Whether a run recorded with the profile `recorded` was started with `profile`.
+
+    The record is read with today's profile model, so a run recorded before a setting existed
+    resumes with that setting at its default; anything the record states must be the same.
+    """
+    given = profile.model_dump(mode="json")
+    if recorded == given:
+        return True
+    try:
+        return validate_profile(recorded).model_dump(mode="json") == given
+    except InputError:
+        return False
 
 
 class RunWriter:
@@ -810,7 +874,7 @@ class RunWriter:
                 f"{run_dir}: already exists; choose a new {option('out')} or add "
                 f"{setting('resume')}"
             )
-        _remove_stale_staging(run_dir)
+        remove_stale_staging(run_dir, keep=lock_held)
         staging = _make_staging(run_dir)
         folder = Folder(staging)
         try:
@@ -834,8 +898,7 @@ class RunWriter:
         fsync_path(run_dir.absolute().parent)
         writer.path = folder.path = run_dir
         writer.arrays = {
-            kind: _open_array(run_dir, kind, "r+", layout)
-            for kind, layout in record["arrays"].items()
+            kind: _open_array(run_dir, record, kind, "r+") for kind in record["arrays"]
         }
         return writer
 
@@ -849,7 +912,7 @@ class RunWriter:
         run_dir = Path(path)
         record = read_record(run_dir)
         refuse_links(run_dir)
-        if record["profile"] != profile.model_dump(mode="json"):
+        if not _started_with(record["profile"], profile):
             raise InputError(
                 f"{run_dir}: {option('resume')} needs the profile the run was started with; the given "
                 f"profile differs (see `zcam inspect {run_dir}`)"
@@ -864,8 +927,7 @@ class RunWriter:
                 ) from None
             run = open_run(run_dir)
             arrays = {
-                kind: _open_array(run_dir, kind, "r+", layout)
-                for kind, layout in run.record["arrays"].items()
+                kind: _open_array(run_dir, run.record, kind, "r+") for kind in run.record["arrays"]
             }
             writer = cls(run_dir, run.record, arrays, folder)
             if run.journal_torn:
@@ -943,7 +1005,7 @@ class RunWriter:
 
     def _write_chunk(self, kind: str, index: int, frame: np.ndarray) -> None:
         array = self.arrays[kind]
-        parts = chunk_parts(kind, index, array.ndim - 1)
+        parts = chunk_parts(array_parts(self.record, kind), index, array.ndim - 1)
         try:
             if _raw_chunks(array):
                 little = np.ascontiguousarray(frame, dtype=array.dtype.newbyteorder("<"))
@@ -979,7 +1041,7 @@ class RunWriter:
         except OSError as exc:
             raise _storage_error(self.path / RECORD_NAME, "write the run record", exc) from None
 
-    def begin_session(self, kind: str, firmware: dict[str, str]) -> None:
+    def begin_session(self, kind: str, firmware: dict[str, Any]) -> None:
         """Record the start of an acquisition session (`start` or `resume`) and its devices."""
         self.record["sessions"].append({"kind": kind, "started": now_iso(), "firmware": firmware})
         self.save_record(status="running", firmware=firmware)
@@ -997,7 +1059,7 @@ class RunWriter:
         The attributes only describe what the record and journal hold, so a failed write (a full
         disk) keeps the previous zarr.json whole and warns instead of failing the run."""
         for kind in self.record["arrays"]:
-            parts = (ARRAY_NAMES[kind], "zarr.json")
+            parts = (*array_parts(self.record, kind), "zarr.json")
             try:
                 meta = json.loads(self.folder.read(parts))
                 meta["attributes"] = array_attributes(self.record, kind, self.done)
@@ -1015,7 +1077,8 @@ def array_attributes(
 ) -> dict[str, Any]:
     """The Zarr attributes of the `kind` array: pixel pitch, units, per-axis scale, and the
     gap (mm) planned for every slot with the stage reading and read-back of each frame taken."""
-    pitch_mm = float(record["profile"]["sensor"]["pixel_pitch_mm"])
+    binning = int(record["profile"]["camera"].get("binning", 1))
+    pitch_mm = float(record["profile"]["sensor"]["pixel_pitch_mm"]) * binning
     events = sorted(
         (e for e in record["plan"]["events"] if e["kind"] == kind), key=lambda e: e["index"]
     )
@@ -1027,6 +1090,49 @@ def array_attributes(
         "gap_mm": [float(e["gap_mm"]) for e in events],
         "stage_mm": [None if t is None else t.get("stage_mm", t["readback_mm"]) for t in taken],
         "readback_mm": [None if t is None else t["readback_mm"] for t in taken],
+    }
+
+
+FRAME_AXES = ("frame", "y", "x")
+"""The dimension names of a run's arrays (record schema 2; schema 1 named them z, y, x)."""
+
+
+def ome_metadata(record: dict[str, Any], kind: str) -> dict[str, Any]:
+    """The `ome` attributes of the `kind` image group: OME-Zarr 0.5 multiscales with one
+    dataset, the array "0". Axes: `frame`, the slot (a custom type with no unit: the frames are
+    uniform in neither gap nor time; `gap_mm` in the array's attributes gives each slot's gap),
+    then y and x (space, millimetre), scaled by the pixel pitch and translated so that the
+    frame's centre, the optical axis, is at y = x = 0 (DESIGN.md §2's pixel convention)."""
+    pitch_mm = float(record["profile"]["sensor"]["pixel_pitch_mm"])
+    _, rows, cols = record["arrays"][kind]["shape"]
+    return {
+        "version": "0.5",
+        "multiscales": [
+            {
+                "name": ARRAY_NAMES[kind].removesuffix(".zarr"),
+                "axes": [
+                    {"name": "frame", "type": "frame"},
+                    {"name": "y", "type": "space", "unit": "millimeter"},
+                    {"name": "x", "type": "space", "unit": "millimeter"},
+                ],
+                "datasets": [
+                    {
+                        "path": IMAGE_DATASET,
+                        "coordinateTransformations": [
+                            {"type": "scale", "scale": [1.0, pitch_mm, pitch_mm]},
+                            {
+                                "type": "translation",
+                                "translation": [
+                                    0.0,
+                                    -(rows - 1) / 2 * pitch_mm,
+                                    -(cols - 1) / 2 * pitch_mm,
+                                ],
+                            },
+                        ],
+                    }
+                ],
+            }
+        ],
     }
 
 
@@ -1061,7 +1167,7 @@ def _new_record(
         },
         "arrays": {
             kind: {
-                "path": ARRAY_NAMES[kind],
+                "path": "/".join((ARRAY_NAMES[kind], IMAGE_DATASET)),
                 "shape": [counts[kind], *frame_shape],
                 "dtype": dtype.str,
             }
@@ -1071,14 +1177,18 @@ def _new_record(
         "sessions": [],
     }
     for kind in kinds:
-        zarr.create_array(
+        image = zarr.create_group(
             store=str(run_dir / ARRAY_NAMES[kind]),
+            attributes={"ome": ome_metadata(record, kind)},
+        )
+        image.create_array(
+            IMAGE_DATASET,
             shape=(counts[kind], *frame_shape),
             chunks=(1, *frame_shape),
             dtype=dtype,
             fill_value=0,
             compressors=None,
-            dimension_names=("z", "y", "x"),
+            dimension_names=FRAME_AXES,
             attributes=array_attributes(record, kind, {}),
         )
     return record

@@ -41,6 +41,7 @@ from zcam.calib.record import (
 from zcam.calib.record import calibrate as calibrate_stacks
 from zcam.config.arguments import Arguments, as_path, shown
 from zcam.config.base import Bool, Finite, Int, Text
+from zcam.config.camera import camera_backend
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile
 from zcam.config.sim import PointsScene
@@ -136,7 +137,7 @@ def source_depth(run: Run, given: float | None, option: str = "source_depth_mm")
 
 def check_compatible(first: Run, second: Run) -> None:
     """Two runs of one calibration must share the pixel pitch and the mask."""
-    pitch, other = first.profile.sensor.pixel_pitch_mm, second.profile.sensor.pixel_pitch_mm
+    pitch, other = first.profile.frame_pixel_pitch_mm, second.profile.frame_pixel_pitch_mm
     if pitch != other:
         raise InputError(
             f"{second.path}: inconsistent pixel pitch: expected {pitch} mm as in {first.path}, "
@@ -288,7 +289,7 @@ def calibrate(
         return ideal_calibration(
             stage_mm,
             gaps_mm,
-            profile.sensor.pixel_pitch_mm,
+            profile.frame_pixel_pitch_mm,
             (run.frames.shape[1], run.frames.shape[2]),
             depths[0] or profile_source_depth_mm(profile),
             inputs={
@@ -311,7 +312,7 @@ def calibrate(
     return calibrate_stacks(
         stack,
         run_mask(run),
-        profile.sensor.pixel_pitch_mm,
+        profile.frame_pixel_pitch_mm,
         second=second,
         wavelength_mm=wavelength_mm,
         drift_degree=drift_degree,
@@ -393,7 +394,7 @@ def check_point_source_profile(profile: Profile, source_depth_mm: float | None, 
     given or taken from that simulated source.
     """
     simulated_depth = profile_source_depth_mm(profile)
-    if profile.camera.kind == "sim" and simulated_depth is None:
+    if camera_backend(profile.camera.kind).renders_at_stage and simulated_depth is None:
         raise InputError(
             f'{where}: [sim.scene]: expected one point source on the axis (kind = "points", '
             "positions_mm = [[0, 0, z_s]]) for a calibration stack"

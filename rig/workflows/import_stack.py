@@ -15,6 +15,7 @@ complete, after every source file has been hashed again and found unchanged.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import shutil
@@ -36,6 +37,7 @@ from zcam.rig.plan import CheckedPlan, expand_plan
 from zcam.rig.storage import importers
 from zcam.rig.storage.importers import SourceFormat, SourceStack
 from zcam.rig.storage.limits import check_claim
+from zcam.rig.storage.outputs import check_writable
 from zcam.rig.storage.runs import Run, RunWriter, now_iso, open_run
 
 DEFAULT_PROFILE = "sim"
@@ -57,15 +59,48 @@ class Orientation:
     flip_y: bool = False
     transpose: bool = False
 
-    def apply(self, frames: np.ndarray) -> np.ndarray:
-        """Frames (N, H, W) reoriented, C-contiguous."""
+    def frame(self, frame: np.ndarray) -> np.ndarray:
+        """One frame (H, W) reoriented: a view (the writer stores it C-contiguous)."""
         if self.transpose:
-            frames = frames.transpose(0, 2, 1)
+            frame = frame.T
         if self.flip_x:
-            frames = frames[:, :, ::-1]
+            frame = frame[:, ::-1]
         if self.flip_y:
-            frames = frames[:, ::-1, :]
-        return np.ascontiguousarray(frames)
+            frame = frame[::-1, :]
+        return frame
+
+    def frame_shape(self, shape: tuple[int, ...]) -> tuple[int, int]:
+        """The (H, W) of a reoriented frame of source (N, H, W) `shape`."""
+        rows, columns = shape[1], shape[2]
+        return (columns, rows) if self.transpose else (rows, columns)
+
+
+class ResolvedFrames:
+    """The source's frames in ascending gap and reoriented, produced one at a time as they are
+    indexed: the import never holds the reordered stack (nor, for an `.npz`, the source's)."""
+
+    ndim = 3
+
+    def __init__(
+        self,
+        frames: np.ndarray | importers.StoredFrames,
+        order: np.ndarray,
+        orientation: Orientation,
+    ) -> None:
+        self._frames, self._order, self._orientation = frames, order, orientation
+        self.dtype = np.dtype(frames.dtype)
+        rows, columns = orientation.frame_shape(tuple(frames.shape))
+        self.shape: tuple[int, int, int] = (len(order), rows, columns)
+        self.size = math.prod(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        return self._orientation.frame(self._frames[int(self._order[k])])
+
+    def max(self) -> Any:
+        return self._frames.max()
 
 
 @dataclass(frozen=True)
@@ -82,13 +117,14 @@ class ImportRequest:
     mask_name: str | None = None
     mask_cells_file: Path | None = None
     mask_pitch_mm: float | None = None
+    useq_file: Path | None = None
 
 
 @dataclass(frozen=True)
 class ResolvedStack:
     """Frames in ascending gap with one gap, stage reading and exposure each."""
 
-    frames: np.ndarray
+    frames: ResolvedFrames
     gaps_mm: np.ndarray
     stage_mm: np.ndarray
     exposure_s: np.ndarray
@@ -110,6 +146,7 @@ def validate_request(request: ImportRequest) -> None:
         raise InputError(
             f"{option('out')} {out}: the folder {out.absolute().parent} does not exist"
         )
+    check_writable(out.absolute().parent, f"{option('out')} {out}")
     _finite_positive(request.pixel_pitch_mm, option("pixel_pitch_mm"))
     _finite_positive(request.mask_pitch_mm, option("mask_pitch_mm"))
     if request.mask_cells_file is not None and request.mask_pitch_mm is None:
@@ -122,9 +159,15 @@ def validate_request(request: ImportRequest) -> None:
             f"{option('mask_pitch_mm')}: expected {setting('mask', 'NAME')} or "
             f"{setting('mask_cells_file', 'FILE')} with it"
         )
+    if request.useq_file is not None and request.gaps_file is not None:
+        raise InputError(
+            f"{option('useq_file')}: give either {option('useq_file')} or "
+            f"{option('gaps_mm_file')}, not both"
+        )
     for name, path in (
         ("gaps_mm_file", request.gaps_file),
         ("mask_cells_file", request.mask_cells_file),
+        ("useq_file", request.useq_file),
     ):
         if path is not None and not path.is_file():
             raise InputError(f"{option(name)} {path}: no such file")
@@ -166,8 +209,9 @@ def _gaps_and_stage(
             return gaps, stack.stage_mm, origin
     elif stack.stage_mm is not None:
         gaps = np.asarray([geometry.gap_mm(float(s)) for s in stack.stage_mm])
-        check_gaps(gaps, len(stack.frames), f"{request.source}: PositionZ through the geometry")
-        return gaps, stack.stage_mm, "PositionZ through the profile geometry"
+        where = f"{option('useq_file')} {request.useq_file}" if request.useq_file else "PositionZ"
+        check_gaps(gaps, len(stack.frames), f"{request.source}: {where} through the geometry")
+        return gaps, stack.stage_mm, f"{where} through the profile geometry"
     else:
         raise InputError(
             f"{request.source}: no gaps in the source (no PositionZ on every plane); "
@@ -187,7 +231,8 @@ def check_complete(stack: SourceStack, request: ImportRequest) -> None:
         missing.append(
             f"gaps (no npz key 'gaps_mm'): add it or give {setting('gaps_mm_file', 'FILE')}"
             if npz
-            else f"gaps (no PositionZ on every plane): give {setting('gaps_mm_file', 'FILE')}"
+            else f"gaps (no PositionZ on every plane): give {setting('gaps_mm_file', 'FILE')}, "
+            f"or {setting('useq_file', 'FILE')} (the MDASequence that took it)"
         )
     if request.pixel_pitch_mm is None and stack.pixel_pitch_mm is None and not explicit_profile:
         where = "no npz key 'pixel_pitch_mm'" if npz else "none in the source"
@@ -226,7 +271,7 @@ def resolve_stack(stack: SourceStack, request: ImportRequest) -> ResolvedStack:
     if gaps.size > 1 and gaps[1] < gaps[0]:
         order = order[::-1]
     return ResolvedStack(
-        request.orientation.apply(stack.frames[order]),
+        ResolvedFrames(stack.frames, order, request.orientation),
         gaps[order],
         stage[order],
         exposure[order],
@@ -242,7 +287,7 @@ def resolve_pixel_pitch(stack: SourceStack, request: ImportRequest) -> tuple[flo
     if stack.pixel_pitch_mm is not None:
         return stack.pixel_pitch_mm, f"{request.source}"
     if request.profile_dir is not None:
-        return request.profile.sensor.pixel_pitch_mm, option("profile")
+        return request.profile.frame_pixel_pitch_mm, option("profile")
     raise InputError(
         f"{request.source}: no pixel pitch in the source; give "
         f"{setting('pixel_pitch_mm', 'P')} or a {option('profile')}"
@@ -342,7 +387,7 @@ def _file_mask(pitch_mm: float | None) -> dict[str, Any]:
     return {"kind": "file", "pitch_mm": pitch_mm, "path": MASK_FILE_NAME}
 
 
-def bit_depth(frames: np.ndarray, profile_bits: int) -> int:
+def bit_depth(frames: ResolvedFrames, profile_bits: int) -> int:
     """Bit depth of integer frames: 8 for 8-bit, else the profile's if the data fit it, else 16."""
     if frames.dtype.itemsize == 1:
         return 8
@@ -361,7 +406,7 @@ def imported_profile(
     data["sim"] = None
     data["mask"] = mask
     data["sensor"].update(
-        pixel_pitch_mm=pitch_mm,
+        pixel_pitch_mm=pitch_mm / request.profile.camera.frame_binning(),
         shape=list(frames.shape[1:]),
         bit_depth=bit_depth(frames, request.profile.sensor.bit_depth),
     )
@@ -386,7 +431,9 @@ def write_run(
     events = expand_plan(profile.plan, profile.geometry)
     plan = CheckedPlan(events, profile.stage.soft_limits_mm)
     frames = resolved.frames
-    writer = RunWriter.create(path, profile, plan, tuple(frames.shape[1:]), frames.dtype)
+    dtype = importers.frame_dtype(frames.dtype, str(imported["source"]))
+    _, rows, columns = frames.shape
+    writer = RunWriter.create(path, profile, plan, (rows, columns), dtype)
     try:
         if cells is not None:
             tifffile.imwrite(path / MASK_FILE_NAME, cells.astype(np.float32))
@@ -410,6 +457,20 @@ def write_run(
         writer.close()
 
 
+def with_useq_positions(stack: SourceStack, request: ImportRequest) -> SourceStack:
+    """The stack with the z positions (and exposures) of `--useq`'s MDASequence, which take
+    the place of the source's own gaps and positions."""
+    if request.useq_file is None:
+        return stack
+    stage_mm, exposure_s = importers.read_useq_positions(request.useq_file, len(stack.frames))
+    return dataclasses.replace(
+        stack,
+        gaps_mm=None,
+        stage_mm=stage_mm,
+        exposure_s=exposure_s if exposure_s is not None else stack.exposure_s,
+    )
+
+
 def import_request(request: ImportRequest) -> None:
     """Import as `request` says (see the module docstring)."""
     validate_request(request)
@@ -418,8 +479,10 @@ def import_request(request: ImportRequest) -> None:
     paths = importers.source_files(request.source, fmt, mapping)
     if request.gaps_file is not None and fmt is not SourceFormat.FOLDER:
         paths.append(request.gaps_file)
+    if request.useq_file is not None:
+        paths.append(request.useq_file)
     before = importers.fingerprint(paths)
-    stack = importers.read_source(request.source, fmt, mapping)
+    stack = with_useq_positions(importers.read_source(request.source, fmt, mapping), request)
     check_complete(stack, request)
     resolved = resolve_stack(stack, request)
     pitch_mm, pitch_from = resolve_pixel_pitch(stack, request)
@@ -467,7 +530,7 @@ def import_summary(run: Run) -> dict[str, Any]:
         "frame_shape": list(frames.shape[1:]),
         "dtype": np.dtype(frames.dtype).str,
         "gap_range_mm": [float(run.gaps_mm[0]), float(run.gaps_mm[-1])],
-        "pixel_pitch_mm": run.profile.sensor.pixel_pitch_mm,
+        "pixel_pitch_mm": run.profile.frame_pixel_pitch_mm,
         "mask": run.profile.mask.model_dump(mode="json"),
     }
 
@@ -486,6 +549,7 @@ class ImportArguments(Arguments):
     mask: Text | None = None
     mask_cells_file: PathArgument | None = None
     mask_pitch_mm: Finite | None = None
+    useq_file: PathArgument | None = None
 
 
 def import_stack(
@@ -501,6 +565,7 @@ def import_stack(
     mask: str | None = None,
     mask_cells_file: str | Path | None = None,
     mask_pitch_mm: float | None = None,
+    useq_file: str | Path | None = None,
 ) -> Run:
     """Import a z-stack taken with other software into the new run folder `out`.
 
@@ -528,6 +593,9 @@ def import_stack(
         The mask's cells (.npy, .png, .tif); needs `mask_pitch_mm`.
     mask_pitch_mm
         The cell pitch of `mask` or `mask_cells_file`.
+    useq_file
+        The useq-schema MDASequence (JSON) that took the stack, for its z positions: a
+        pymmcore-plus MDA's OME-TIFF records none.
 
     Returns
     -------
@@ -546,6 +614,7 @@ def import_stack(
         mask=mask,
         mask_cells_file=mask_cells_file,
         mask_pitch_mm=mask_pitch_mm,
+        useq_file=useq_file,
     )
     name = given.profile if given.profile is not None else DEFAULT_PROFILE
     request = ImportRequest(
@@ -559,6 +628,7 @@ def import_stack(
         mask_name=given.mask,
         mask_cells_file=given.mask_cells_file,
         mask_pitch_mm=given.mask_pitch_mm,
+        useq_file=given.useq_file,
     )
     import_request(request)
     return open_run(given.out)

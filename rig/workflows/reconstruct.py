@@ -54,7 +54,9 @@ from zcam.calib.record import Calibration, check_fitted_mask
 from zcam.config.arguments import checked_bool
 from zcam.config.errors import InputError
 from zcam.config.names import option, setting
+from zcam.config.profile import Profile
 from zcam.config.recon import ReconOptions
+from zcam.config.sim import PointsScene, SpheresScene
 from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
 from zcam.recon.masks import Mask, mask_from_settings
@@ -105,7 +107,7 @@ def run_frames(run: Run) -> np.ndarray:
 
 def calibrated_geometry(run: Run, calibration: Calibration) -> StackGeometry:
     """True gaps and drifts of a run's frames from a calibration; checks they belong together."""
-    pitch = run.profile.sensor.pixel_pitch_mm
+    pitch = run.profile.frame_pixel_pitch_mm
     if not math.isclose(pitch, calibration.pixel_pitch_mm, rel_tol=PITCH_RTOL):
         raise InputError(
             f"{run.path}: pixel pitch {pitch} mm differs from the calibration's {calibration.pixel_pitch_mm} mm"
@@ -461,10 +463,12 @@ def reconstruct(
         (x, y, width, height): the region of interest in pixels of the full frame, before
         binning. Default: ``recon.roi``, else the whole frame.
     scene_margin
-        Voxels the scene extends beyond the measurement on each side laterally, or ``"auto"``:
-        enough to hold every point whose shadow falls on the sensor at some gap (at the
-        paper's size 200 a side, 15× the scene voxels and about 5× the time per iteration).
-        Default: ``recon.scene_margin``.
+        Voxels the scene extends beyond the measurement on each side laterally, or a field:
+        ``"auto"``, the field the measurement constrains well (every point whose shadow covers
+        the measurement's centre at every gap; at the paper's size 45 and 15 voxels a side,
+        about 1.35× the time per iteration of 0), or ``"full"``, every point whose shadow
+        falls on the sensor at some gap (200 a side there, 15× the scene voxels and about 6×
+        the time per iteration). Default: ``recon.scene_margin`` (``"auto"``).
     progress
         Show the solver's progress bar on stderr, whether or not it is a terminal (in a
         notebook too).
@@ -565,8 +569,8 @@ def execute(
         "title": (
             f"{run.path.name}: {options.solver}, λ_rel {setup.lambda_rel:g}, {options.model} model"
         ),
-        "run": str(run.path),
-        "calibration": str(setup.calibration_path) if setup.calibration_path else None,
+        "run": os.path.abspath(run.path),
+        "calibration": os.path.abspath(setup.calibration_path) if setup.calibration_path else None,
         "solver": options.solver,
         "lambda_rel": setup.lambda_rel,
         "lambda_abs": result.lambda_abs,
@@ -599,7 +603,21 @@ def execute(
         model_volume=result.volume,
         scene_grid=scene,
         summary=summary,
+        truth_mm=simulated_truth_mm(run.profile),
     )
+
+
+def simulated_truth_mm(profile: Profile) -> np.ndarray | None:
+    """The (x, y, z) mm centres of the profile's simulated points or balls when its frames are
+    renders of them (the virtual camera), else None: what the figures mark as the truth."""
+    scene = profile.sim.scene if profile.sim is not None else None
+    if profile.camera.kind != "sim":
+        return None
+    if isinstance(scene, SpheresScene):
+        return np.asarray(scene.centres_mm, dtype=np.float64).reshape(-1, 3)
+    if isinstance(scene, PointsScene):
+        return np.asarray(scene.positions_mm, dtype=np.float64).reshape(-1, 3)
+    return None
 
 
 CARTESIAN_CHUNK_PLANES = 8
