@@ -225,11 +225,14 @@ def _in_small_fs(tmp_path: Path, size_kib: int, script: str) -> subprocess.Compl
 @pytest.mark.slow
 @pytest.mark.e2e
 @needs_namespace
-@pytest.mark.parametrize("size_kib", [28, 44, 60])
+@pytest.mark.parametrize("size_kib", [28, 44, 68, 100])
 def test_a_disk_that_fills_up_mid_run_fails_it_and_loses_nothing(tmp_path, size_kib):
     # 16 frames of 1.5 KiB, a 6 KiB journal whose lines cross page boundaries, an 8 KiB
-    # run.json replaced after each session: the disk fills at a different write for each size.
-    # Whatever the write: exit 1 with one line, nothing torn, nothing that says "running",
+    # run.json replaced at each session's start and end (so it needs room for two): the disk
+    # fills at a different write for each size (tmpfs pages of 4 KiB, the OME-Zarr layout):
+    # the first session's record, a chunk, a journal line, the last record.
+    # Whatever the write: exit 1 with one line, nothing torn, nothing that says "running"
+    # (a run whose first session could not be recorded stays as created, without a frame),
     # every journalled frame verifies; copied to a roomier disk, the run resumes to completion.
     n_positions = 16
     profile_path = tmp_path / "rig.toml"
@@ -251,9 +254,9 @@ def test_a_disk_that_fills_up_mid_run_fails_it_and_loses_nothing(tmp_path, size_
     assert len(err) == 1 and "No space left" in err[0] and "Traceback" not in err[0], err
     run_dir = tmp_path / "keep" / "run"
     run = open_run(run_dir)
-    assert run.status == "interrupted"
+    assert run.status == "interrupted" or (run.status == "created" and not run.journal)
     assert not run.journal_torn and run.verify() == []
-    assert (run_dir / JOURNAL_NAME).read_bytes().endswith(b"\n") or not run.journal
+    assert not run.journal or (run_dir / JOURNAL_NAME).read_bytes().endswith(b"\n")
     if len(run.journal) < n_positions:
         assert inspect_run(run_dir)["problems"], "missing frames are problems once nothing runs"
     else:
