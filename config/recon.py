@@ -35,6 +35,7 @@ from pydantic import AfterValidator, Field, model_validator
 
 from zcam.config.arguments import Arguments
 from zcam.config.base import (
+    MAX_LENGTH_MM,
     NonNegativeFloat,
     NonNegativeInt,
     PositiveFloat,
@@ -130,7 +131,7 @@ class ReconOptions(Arguments):
     )
     depth_range_mm: tuple[PositiveLength, PositiveLength] = Field(
         default=(PROFILE_DEFAULTS.depth_near_mm, PROFILE_DEFAULTS.depth_far_mm),
-        description="(near, far) depths in mm, 0 < near < far",
+        description=f"(near, far) depths in mm, 0 < near < far ≤ {MAX_LENGTH_MM:g}",
     )
     binning: PositiveInt = PROFILE_DEFAULTS.bin
     roi_px: RegionPx | None = Field(

@@ -187,6 +187,10 @@ def test_open_volume_names_a_folder_that_is_not_one(tmp_path):
         ({"kernel": "measured"}, "kernel: expected 'mask' or 'psf', got 'measured'"),
         ({"depth_range_mm": (10.0, 5.0)}, "depth_range_mm: expected 0 < near < far, got 10.0 5.0"),
         ({"depth_range_mm": 5}, "depth_range_mm: expected (near, far) depths in mm"),
+        (
+            {"depth_range_mm": (5.0, 1e308)},
+            "depth_range_mm: expected (near, far) depths in mm, 0 < near < far ≤ 10000, got",
+        ),
         ({"binning": 2.0}, "binning: expected an integer, got 2.0"),
         ({"roi_px": (0, 0, 8)}, "roi_px: expected (x, y, width, height) in whole pixels"),
         ({"scene_margin": "wide"}, "scene_margin: expected 'auto', 'full' or a whole number"),
