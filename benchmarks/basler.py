@@ -33,7 +33,8 @@ from printing import print_figures
 from pypylon import pylon
 
 from zcam.config.profile import load_profile, parse_profile
-from zcam.rig.devices.factory import grbl_emulator_settings, open_devices
+from zcam.rig.devices.factory import grbl_emulator_settings
+from zcam.rig.devices.opener import open_devices
 from zcam.rig.engine import RunState
 from zcam.rig.workflows.acquire import run_acquisition
 from zcam.sim.grbl import GrblEmulator
