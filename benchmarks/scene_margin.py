@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as temporary:
         folder = Path(temporary)
         os.environ["ZCAM_CACHE_DIR"] = str(folder / "cache")
+        from zcam.config.recon import ReconOptions
         from zcam.recon.reconstruct import problem_from_plan, solve_problem
         from zcam.rig.workflows.reconstruct import load_frames, prepare, reconstruct
 
@@ -74,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             figures[f"margin_{margin}_reconstruct_and_write_s"] = time.perf_counter() - start
         problems = {}
         for margin in MARGINS:
-            setup = prepare(run, calibration, scene_margin=margin)
+            setup = prepare(run, calibration, ReconOptions(scene_margin=margin))
             problems[margin] = problem_from_plan(
                 load_frames(setup), setup.geometry, setup.mask, setup.plan
             )

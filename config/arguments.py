@@ -7,7 +7,8 @@ per parameter, `NAME: expected …, got …`, with the value as Python writes it
 takes one of several forms (a depth, or one depth per run) says so in its field's
 `description`, which the line quotes instead of each form's complaint. A numpy scalar or array
 counts as the number or list it holds (`np.int64(30)` is an integer, `np.float64(2.5)` is not). A path argument is a `str`
-or an `os.PathLike` (`PathArgument` in a model, `as_path` alone).
+or an `os.PathLike` (`PathArgument` in a model, `as_path` alone). A line names the parameter as
+its reader knows it (`zcam.config.names.option`): on the command line, by its flag.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import pydantic
 from pydantic import BaseModel, BeforeValidator, ConfigDict
 
 from zcam.config.errors import InputError
+from zcam.config.messages import validation_lines
+from zcam.config.names import option
 
 MAX_SHOWN = 80
 """Characters of a given value that a message quotes."""
@@ -95,8 +98,6 @@ def _lines(
 ) -> list[str]:
     """One line per wrong parameter: its field's description when it has one, else the line a
     profile would get, in a Python caller's words and with the value as Python writes it."""
-    from zcam.config.profile import validation_lines
-
     lines: list[str] = []
     for error, line in zip(
         exc.errors(include_url=False), validation_lines(exc, model), strict=True
@@ -112,6 +113,9 @@ def _lines(
             given = error.get("input")
             if sep and not isinstance(given, dict):
                 line = f"{head}, got {shown(given)}"
+        head, sep, rest = line.partition(": ")
+        if sep and head in model.model_fields:
+            line = f"{option(head)}: {rest}"
         if line not in lines:
             lines.append(line)
     return lines

@@ -282,7 +282,7 @@ def read_mask_image(path: Path) -> np.ndarray:
             f"{path}: the mask image claims {pixels} pixels, more than {MAX_MASK_IMAGE_PIXELS}"
         )
     if path.suffix.lower() in (".tif", ".tiff"):
-        image = tifffile.imread(path)
+        image: np.ndarray | None = tifffile.imread(path)
     else:
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:

@@ -48,7 +48,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import scipy.fft
@@ -309,16 +309,6 @@ def plan_problem(
     )
 
 
-def window_stack(
-    frames: np.ndarray, geometry: StackGeometry, window: SensorWindow
-) -> tuple[np.ndarray, StackGeometry]:
-    """Full frames and their geometry → the windowed, binned frames and theirs (pitch n·Δp)."""
-    if window.is_identity:
-        return frames, geometry
-    shape = frames.shape[1:]
-    return window.apply(frames), window_geometry(geometry, shape, window)
-
-
 def window_geometry(
     geometry: StackGeometry, frame_shape: tuple[int, int], window: SensorWindow
 ) -> StackGeometry:
@@ -509,7 +499,7 @@ def solve_problem(
         raise InputError(f"solver: expected one of {', '.join(SOLVERS)}, got {solver!r}")
     if iterations < 1:
         raise InputError(f"iterations: expected ≥ 1, got {iterations}")
-    options = {"rank": rank} if solver == "fista" and rank is not None else {}
+    options: dict[str, Any] = {"rank": rank} if solver == "fista" and rank is not None else {}
     result = SOLVERS[solver](
         problem.operator,
         problem.data,

@@ -65,11 +65,12 @@ def test_the_readme_example_runs_and_finds_every_ball(readme_run):
     assert calibration.kind == "measured" and calibration.usable.all()
     # Issue 24: the default scene is the well-constrained field, not the full one, and the
     # figures know the simulated balls.
+    from zcam.config.recon import ReconOptions
     from zcam.rig.workflows.reconstruct import prepare
 
     inputs = (folder / "scene-run", folder / "calibration.json")
     assert list(volume.model_volume.shape) == list(prepare(*inputs).plan.scene.shape)
-    full = prepare(*inputs, scene_margin="full").plan.scene.shape
+    full = prepare(*inputs, ReconOptions(scene_margin="full")).plan.scene.shape
     assert np.prod(volume.model_volume.shape) * 4 < np.prod(full)
     np.testing.assert_array_equal(volume.truth_mm, np.asarray(centres))
 
@@ -186,6 +187,10 @@ def test_open_volume_names_a_folder_that_is_not_one(tmp_path):
         ({"kernel": "measured"}, "kernel: expected 'mask' or 'psf', got 'measured'"),
         ({"depth_range_mm": (10.0, 5.0)}, "depth_range_mm: expected 0 < near < far, got 10.0 5.0"),
         ({"depth_range_mm": 5}, "depth_range_mm: expected (near, far) depths in mm"),
+        (
+            {"depth_range_mm": (5.0, 1e308)},
+            "depth_range_mm: expected (near, far) depths in mm, 0 < near < far ≤ 10000, got",
+        ),
         ({"binning": 2.0}, "binning: expected an integer, got 2.0"),
         ({"roi_px": (0, 0, 8)}, "roi_px: expected (x, y, width, height) in whole pixels"),
         ({"scene_margin": "wide"}, "scene_margin: expected 'auto', 'full' or a whole number"),
@@ -354,9 +359,9 @@ def test_calibration_write_refuses_an_existing_file_and_a_missing_folder(tmp_pat
 
 
 def test_numpy_numbers_count_as_the_numbers_they_hold():
-    from zcam.rig.workflows.reconstruct import check_options
+    from zcam.config.recon import ReconOptions
 
-    options = check_options(
+    options = ReconOptions.checked(
         iterations=np.int64(30),
         lambda_rel=np.float32(0.5),
         planes=np.arange(3),
@@ -366,6 +371,6 @@ def test_numpy_numbers_count_as_the_numbers_they_hold():
     assert (options.iterations, options.lambda_rel, options.planes) == (30, 0.5, [0, 1, 2])
     assert (options.roi_px, options.depth_range_mm) == ((2, 0, 8, 8), (5.0, 10.0))
     with pytest.raises(zcam.InputError, match=r"^iterations: expected an integer, got 30.0$"):
-        check_options(iterations=np.float64(30))
+        ReconOptions.checked(iterations=np.float64(30))
     with pytest.raises(zcam.InputError, match=r"^binning: expected an integer, got True$"):
-        check_options(binning=np.bool_(True))
+        ReconOptions.checked(binning=np.bool_(True))

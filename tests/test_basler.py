@@ -51,7 +51,8 @@ from zcam.rig.devices.camera import (  # noqa: E402
     Shutter,
     check_camera_frames,
 )
-from zcam.rig.devices.factory import Devices, open_camera  # noqa: E402
+from zcam.rig.devices.factory import open_camera  # noqa: E402
+from zcam.rig.devices.opener import Devices  # noqa: E402
 from zcam.rig.devices.simulated import SimulatedCamera, open_sim_rig  # noqa: E402
 from zcam.rig.errors import CameraError  # noqa: E402
 from zcam.rig.storage.runs import open_run  # noqa: E402
@@ -435,7 +436,7 @@ def test_a_failed_buffer_is_retried_by_the_engine_and_journalled(
 
     @contextlib.contextmanager
     def devices(profile: Profile, home: bool) -> Iterator[Devices]:
-        from zcam.rig.devices.factory import open_devices
+        from zcam.rig.devices.opener import open_devices
 
         with open_devices(profile, home) as rig:
             camera = rig.camera
