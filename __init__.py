@@ -47,6 +47,7 @@ _EXPORTS = {
     "Reconstruction": "zcam.rig.storage.volumes",
     "open_volume": "zcam.rig.storage.volumes",
     "analyze": "zcam.recon.analysis",
+    "design_mask": "zcam.rig.workflows.design_mask",
     "load_profile": "zcam.config.profile",
     "Profile": "zcam.config.profile",
     "InputError": "zcam.config.errors",

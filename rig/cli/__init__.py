@@ -40,6 +40,7 @@ COMMANDS = (
     "reconstruct",
     "resolution",
     "analyze",
+    "design_mask",
     "cache",
     "sim",
 )
