@@ -8,9 +8,10 @@ supplies them instead (`DesignRig.from_profile`). The mask is `cells` (rows, col
 `open_area` bounds the open fraction of the cells; `min_feature_mm` (a whole number of cells,
 default one) is the fabrication's smallest feature: every run of equal values in a separable
 design's sequences, and every open or closed region of a general one, is at least that wide.
-The cost (recon.analysis.design_cost) assumes a scene of `lit_voxels` lit voxels at
-`dynamic_range_db`; the search (recon.mask_design) runs `iterations` gradient iterations, then
-up to `moves` discrete moves, from a seeded start.
+The cost (recon.analysis.design_cost) is on the analysis spectrum (`window` "hann", as
+`zcam analyze` shows it) or on the operator's (`window` "none"), of m(α/σ) or with `falloff`
+m(α/σ)/σ², for a scene of `lit_voxels` lit voxels at `dynamic_range_db`; the search (recon.mask_design) runs `iterations` gradient iterations from
+each of `starts` starts seeded by `seed`, then up to `moves` discrete moves from the best.
 """
 
 from __future__ import annotations
@@ -72,10 +73,12 @@ class DesignSettings(Settings):
     dynamic_range_db: PositiveFloat = 71.95
     lit_voxels: PositiveFloat = 300.0
     falloff: Bool = False
+    window: Literal["hann", "none"] = "hann"
     start: Literal["random", "mseq"] = "random"
     seed: NonNegativeInt = 0
-    iterations: PositiveInt = 200
-    moves: NonNegativeInt = 200
+    starts: Annotated[PositiveInt, Field(le=1000)] = 8
+    iterations: PositiveInt = 30
+    moves: NonNegativeInt = 100
 
     @model_validator(mode="after")
     def _consistent(self) -> DesignSettings:

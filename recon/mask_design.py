@@ -8,27 +8,35 @@ The cost is `zcam.recon.analysis.design_cost`'s Wiener error over the achievable
   is K = ½(K[1, 1] + K[s, t]) through `SpectrumModel.pairs`: a few FFTs and one batched product
   per evaluation, the gradient the same again (`SeparableDesign`).
 - general: the cells themselves, relaxed to [0, 1]; the spectrum goes through the windowed
-  kernel planes and a 3D FFT (`GeneralDesign`), some 10× the separable cost per evaluation,
-  growing with the cells per side (the sparse products) on top of a fixed FFT.
+  kernel planes (sparse products, growing with the cells per side) and a 3D FFT (fixed by the
+  grid) (`GeneralDesign`); benchmarks/design_mask.py times it against the separable form.
 
 The search (`search`), seeded and deterministic:
 
-1. gradient: rounds of `ROUND_ITERATIONS` L-BFGS-B iterations on the relaxation, the objective
-   C/C_start + `OPEN_AREA_PENALTY`·(distance of the open area outside its bounds)², until
-   `iterations` are done or a round stops improving; the state is saved after every round;
+1. gradient, from each of `starts` grey starting points (`SearchTask.start_point`, seeded):
+   rounds of `ROUND_ITERATIONS` L-BFGS iterations on θ, x = c + r·tanh(β·θ) (c, r the
+   bounds' centre and half width) with β = 1, 2, 4, … per round, which draws the relaxation
+   to the bounds' ends; the objective is C/C_ref + `OPEN_AREA_PENALTY`·(distance of the open
+   area outside its bounds)², for `iterations` per start or until a round stops improving;
 2. binarize (sign, or threshold ½) and repair: runs (separable) or regions (general) narrower
-   than the smallest feature are merged, and the open area is brought inside its bounds;
-3. moves: flips of one feature (k consecutive entries of s or t, or a k × k block of cells),
-   ranked by the gradient's first-order change, the `CANDIDATES` best feasible ones (the
-   smallest feature and the open-area bounds kept) costed exactly by the incremental update
-   K + ΔK (ΔK of the flipped entries alone), the best improving one taken; until none improves
-   or `moves` are done. The state is saved after every move.
+   than the smallest feature are merged, and features are flipped until the open area is in
+   its bounds; the best start is kept (the starts' local optima differ by a few per cent);
+3. moves from the best: flips of one feature (k consecutive entries of s or t, or a k × k
+   block of cells), ranked by the gradient's first-order change, the `CANDIDATES` best
+   feasible ones (the smallest feature and the open-area bounds kept) costed exactly by the
+   incremental update K + ΔK (ΔK of the flipped entries alone), the best improving one taken,
+   until none improves or `moves` are done.
 
-Resuming from a saved state continues exactly as the uninterrupted run: a round restarts
-L-BFGS-B from its first iterate, so the sequence of rounds does not depend on where a run was
-cut. Grey designs stop after step 1. The search runs on a `SpectrumModel` with `SEARCH_NODES`
-Gauss nodes per σ voxel (costs within 0.1 % of the kernel's 16-node quadrature at the Fig. 5
-size); the figures of the report use the kernel's own quadrature.
+The state is saved after every round, start and move. Resuming from it continues exactly as
+the uninterrupted run: a round restarts L-BFGS from its first iterate, so the sequence of
+rounds does not depend on where a run was cut. Grey designs skip the binarization and the
+moves. The search runs on a `SpectrumModel` with `SEARCH_NODES` Gauss nodes per σ voxel (costs
+within 0.1 % of the kernel's 16-node quadrature at the Fig. 5 size); the report's figures use
+the kernel's own quadrature.
+
+A single flip rarely improves a binarized start: the relaxation's optimum sits at a corner of
+the box where every flip's first-order change is uphill (its KKT conditions), so the moves
+mostly polish; the starts carry the search.
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import scipy.optimize
@@ -50,10 +58,12 @@ from zcam.recon.masks import max_length_sequence
 logger = logging.getLogger(__name__)
 
 SEARCH_NODES = 2
-START_AMPLITUDE = 0.05
+START_AMPLITUDE = 0.3
 """A "random" start is grey: the relaxation's centre plus this much seeded noise (a binary
 start is a corner the gradient phase only leaves towards grey, which binarizing undoes)."""
-ROUND_ITERATIONS = 10
+TANH_EDGE = 1e-9
+"""How close to a bound x is taken when it is mapped back to θ = artanh(·)/β."""
+ROUND_ITERATIONS = 15
 OPEN_AREA_PENALTY = 1e3
 CANDIDATES = 4
 MAX_RANKED = 4096
@@ -69,33 +79,6 @@ class Move:
     axis: int
     start: tuple[int, ...]
     size: int
-
-
-class Design(Protocol):
-    """A parametrization: variables x (a flat float64 array) ↔ cells, spectrum and gradient."""
-
-    size: int
-    bounds: tuple[float, float]
-
-    def cells(self, x: np.ndarray) -> np.ndarray: ...
-
-    def open_area(self, x: np.ndarray) -> tuple[float, np.ndarray]: ...
-
-    def band_values(self, x: np.ndarray) -> np.ndarray: ...
-
-    def gradient(self, x: np.ndarray, weights: np.ndarray) -> np.ndarray: ...
-
-    def binarize(self, x: np.ndarray) -> np.ndarray: ...
-
-    def ranked_moves(self, x: np.ndarray, gradient: np.ndarray, feature: int) -> list[Move]: ...
-
-    def flipped(self, x: np.ndarray, move: Move) -> np.ndarray: ...
-
-    def delta(self, x: np.ndarray, move: Move) -> np.ndarray: ...
-
-    def feasible(self, x: np.ndarray, feature: int) -> bool: ...
-
-    def repair(self, x: np.ndarray, feature: int) -> np.ndarray: ...
 
 
 def _runs(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -362,18 +345,23 @@ CostFunction = Callable[[np.ndarray], tuple[float, np.ndarray]]
 class SearchState:
     """Where a search stands; enough to resume it exactly.
 
-    phase: "gradient", "moves" or "done". x: the variables. iterations and moves: those done.
-    reference_cost: the cost at the start (the gradient phase's objective is C/C_ref).
-    cost: the cost at x. history: one record per gradient iteration and per move (phase,
-    step, cost, open_area, evaluations, seconds since the start). evaluations: cost
-    evaluations so far; elapsed_s: time spent searching (over every session).
+    phase: "gradient", "moves" or "done". start: the start the gradient phase is at (of
+    `SearchTask.starts`); x: its variables and iterations its gradient iterations so far.
+    best_x, best_cost: the best start finished so far (binarized for a binary design).
+    reference_cost: the first start's cost (the gradient objective is C/C_ref). cost: at x.
+    moves: moves done. history: one record per gradient iteration and per move (phase, start,
+    step, cost, open_area, evaluations, seconds). evaluations: cost evaluations so far;
+    elapsed_s: time spent searching (over every session).
     """
 
     phase: str
     x: np.ndarray
     reference_cost: float
     cost: float
+    start: int = 0
     iterations: int = 0
+    best_x: np.ndarray | None = None
+    best_cost: float = math.inf
     moves: int = 0
     evaluations: int = 0
     elapsed_s: float = 0.0
@@ -383,6 +371,7 @@ class SearchState:
         self.history.append(
             {
                 "phase": self.phase,
+                "start": self.start,
                 "step": step,
                 "cost": self.cost,
                 "open_area": open_area,
@@ -394,7 +383,12 @@ class SearchState:
 
 @dataclass(frozen=True)
 class SearchTask:
-    """What `search` optimizes: a parametrization, its cost and the limits."""
+    """What `search` optimizes: a parametrization, its cost, the limits and the budget.
+
+    start_point(k): the variables the k-th of `starts` starts from. iterations: gradient
+    iterations per start; moves: at most. baseline: a mask's name and cost that progress
+    lines compare the cost with.
+    """
 
     design: SeparableDesign | GeneralDesign
     cost: CostFunction
@@ -403,20 +397,25 @@ class SearchTask:
     binary: bool
     iterations: int
     moves: int
+    start_point: Callable[[int], np.ndarray]
+    starts: int = 1
     baseline: tuple[str, float] | None = None
-    """A mask's name and cost that progress lines compare the cost with."""
 
     def describe(self, cost: float, start: float) -> str:
-        """`cost` as progress prints it: against the baseline, else against the start."""
+        """`cost` as progress prints it: against the baseline, else against the first start."""
         if self.baseline is not None:
             return f"cost {cost:.6g} ({cost / self.baseline[1]:.4f} × {self.baseline[0]}'s)"
         return f"cost {cost:.6g} ({cost / start:.4f} × the start's)"
 
 
-def start_state(task: SearchTask, x0: np.ndarray) -> SearchState:
-    """The state before the first iteration, at x0 (clipped to the bounds)."""
+def _at(task: SearchTask, x0: np.ndarray) -> tuple[np.ndarray, float]:
     x = np.clip(np.asarray(x0, np.float64), *task.design.bounds)
-    cost, _ = task.cost(task.design.band_values(x))
+    return x, task.cost(task.design.band_values(x))[0]
+
+
+def start_state(task: SearchTask) -> SearchState:
+    """The state before the first iteration, at the first start point."""
+    x, cost = _at(task, task.start_point(0))
     state = SearchState("gradient", x, reference_cost=cost, cost=cost, evaluations=1)
     state.record(0, task.design.open_area(x)[0], 0.0)
     return state
@@ -435,9 +434,10 @@ def search(
     on_state: Callable[[SearchState], None] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> SearchState:
-    """Continue `state` to the end: gradient rounds, binarization, moves (module docstring).
+    """Continue `state` to the end: per start, gradient rounds and binarization; then moves
+    from the best start (module docstring).
 
-    `on_state` is called with the state after every round and every move (to save it);
+    `on_state` is called with the state after every round, start and move (to save it);
     `progress` with one line of text at the same points (also logged at INFO).
     """
     started, base_s = time.perf_counter(), state.elapsed_s
@@ -455,15 +455,26 @@ def search(
         if on_state is not None:
             on_state(state)
 
-    if state.phase == "gradient":
+    while state.phase == "gradient":
         _gradient_phase(task, state, checkpoint, report, clock)
         if task.binary:
             _binarize(task, state)
-            state.phase = "moves"
-            state.record(state.moves, task.design.open_area(state.x)[0], clock())
-            report(f"binarized: {task.describe(state.cost, state.reference_cost)}")
+        report(
+            f"start {state.start + 1}/{task.starts}"
+            f"{' binarized' if task.binary else ''}: {task.describe(state.cost, state.reference_cost)}"
+        )
+        if state.cost < state.best_cost:
+            state.best_x, state.best_cost = state.x.copy(), state.cost
+        if state.start + 1 < task.starts:
+            state.start += 1
+            state.iterations = 0
+            state.x, state.cost = _at(task, task.start_point(state.start))
+            state.evaluations += 1
         else:
-            state.phase = "done"
+            assert state.best_x is not None  # every start ends with a cost below inf
+            state.x, state.cost = state.best_x, state.best_cost
+            state.phase = "moves" if task.binary else "done"
+            state.record(state.moves, task.design.open_area(state.x)[0], clock())
         checkpoint()
     if state.phase == "moves":
         _move_phase(task, state, checkpoint, report, clock)
@@ -473,43 +484,54 @@ def search(
 
 
 def _gradient_phase(task: SearchTask, state: SearchState, checkpoint, report, clock) -> None:
+    """Rounds of L-BFGS on θ with x = c + r·tanh(β·θ) (c, r: the bounds' centre and half
+    width), β = 2^round: the relaxation, drawn towards the bounds' ends round by round."""
     design, reference = task.design, state.reference_cost
+    lo, hi = design.bounds
+    centre, half = (lo + hi) / 2, (hi - lo) / 2
     last: dict[str, float] = {}
 
-    def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
-        cost, weights = task.cost(design.band_values(x))
-        state.evaluations += 1
-        area, area_gradient = design.open_area(x)
-        excess = _outside(area, task.open_area)
-        last.update(cost=cost, area=area)
-        value = cost / reference + OPEN_AREA_PENALTY * excess**2
-        gradient = design.gradient(x, weights) / reference
-        gradient += 2 * OPEN_AREA_PENALTY * excess * area_gradient
-        return value, gradient
-
-    def on_iteration(intermediate_result: scipy.optimize.OptimizeResult) -> None:
-        state.iterations += 1
-        state.cost = last["cost"]
-        state.record(state.iterations, last["area"], clock())
-
-    bounds = [design.bounds] * design.size
     while state.iterations < task.iterations:
-        before = objective(state.x)[0]
+        beta = 2.0 ** (state.iterations // ROUND_ITERATIONS)
+
+        def variables(theta: np.ndarray, beta: float = beta) -> np.ndarray:
+            return centre + half * np.tanh(beta * theta)
+
+        def objective(theta: np.ndarray, beta: float = beta) -> tuple[float, np.ndarray]:
+            x = variables(theta)
+            cost, weights = task.cost(design.band_values(x))
+            state.evaluations += 1
+            area, area_gradient = design.open_area(x)
+            excess = _outside(area, task.open_area)
+            last.update(cost=cost, area=area)
+            value = cost / reference + OPEN_AREA_PENALTY * excess**2
+            gradient = design.gradient(x, weights) / reference
+            gradient += 2 * OPEN_AREA_PENALTY * excess * area_gradient
+            slope = half * beta * (1 - ((x - centre) / half) ** 2)
+            return value, gradient * slope
+
+        def on_iteration(intermediate_result: scipy.optimize.OptimizeResult) -> None:
+            state.iterations += 1
+            state.cost = last["cost"]
+            state.record(state.iterations, last["area"], clock())
+
+        inside = np.clip((state.x - centre) / half, -1 + TANH_EDGE, 1 - TANH_EDGE)
+        theta = np.arctanh(inside) / beta
+        before = objective(theta)[0]
         budget = min(ROUND_ITERATIONS, task.iterations - state.iterations)
         result = scipy.optimize.minimize(
             objective,
-            state.x,
+            theta,
             jac=True,
             method="L-BFGS-B",
-            bounds=bounds,
             callback=on_iteration,
             options={"maxiter": budget, "ftol": 1e-15, "gtol": 1e-15},
         )
-        state.x = np.asarray(result.x, np.float64)
+        state.x = variables(np.asarray(result.x, np.float64))
         state.cost, _ = task.cost(design.band_values(state.x))
         state.evaluations += 1
         report(
-            f"gradient iteration {state.iterations}/{task.iterations}: "
+            f"gradient iteration {state.iterations}/{task.iterations} (β {beta:g}): "
             f"{task.describe(state.cost, reference)}, open area {design.open_area(state.x)[0]:.3f}"
         )
         checkpoint()

@@ -107,7 +107,13 @@ def small_task(grid: KernelGrid, structure: str, **limits) -> mask_design.Search
         "moves": 10,
     }
     settings.update(limits)
-    return mask_design.SearchTask(design, design_cost.WienerCost(band, noise), **settings)
+    return mask_design.SearchTask(
+        design,
+        design_cost.WienerCost(band, noise),
+        start_point=lambda k: design.initial(np.random.default_rng([4, k]), "random"),
+        starts=2,
+        **settings,
+    )
 
 
 @pytest.mark.parametrize("structure", ["separable", "general"])
@@ -152,8 +158,7 @@ def test_incremental_move_matches_a_full_recomputation(small_grid, structure, si
 
 def test_search_keeps_the_smallest_feature_and_the_open_area(small_grid):
     task = small_task(small_grid, "separable", open_area=(0.45, 0.55), feature=2)
-    start = mask_design.start_state(task, task.design.initial(np.random.default_rng(4), "random"))
-    state = mask_design.search(task, start)
+    state = mask_design.search(task, mask_design.start_state(task))
     s, t = task.design.split(state.x)
     for sequence in (s, t):
         assert set(np.unique(sequence)) <= {-1.0, 1.0}
@@ -170,8 +175,7 @@ def test_search_keeps_the_smallest_feature_and_the_open_area(small_grid):
 
 def test_general_search_keeps_blocks_of_the_smallest_feature(small_grid):
     task = small_task(small_grid, "general", feature=2, iterations=10, moves=5)
-    start = mask_design.start_state(task, task.design.initial(np.random.default_rng(5), "random"))
-    state = mask_design.search(task, start)
+    state = mask_design.search(task, mask_design.start_state(task))
     cells = task.design.cells(state.x)
     assert mask_design._regular(cells, 2)
     assert 0.3 <= cells.mean() <= 0.7
@@ -192,7 +196,8 @@ def test_settings_refuse_what_cannot_be_fabricated(tmp_path):
 
 SMALL_ARGV = [
     *("--pixel-pitch-mm", "0.3", "--sensor", "12,16", "--positions", "8"),
-    *("--pitch-mm", "0.12", "--cells", "15,17", "--iterations", "40", "--moves", "8"),
+    *("--pitch-mm", "0.12", "--cells", "15,17", "--starts", "3", "--iterations", "20"),
+    *("--moves", "8"),
 ]
 
 
@@ -224,7 +229,7 @@ def test_design_interrupted_at_a_progress_line_resumes_to_the_same_mask(small_de
         text=True,
     )
     for line in process.stderr:
-        if "gradient iteration 20/" in line:
+        if "start 2/3" in line:
             process.send_signal(signal.SIGINT)
             break
     process.stderr.read()
@@ -277,9 +282,12 @@ def test_outputs_agree_with_each_other_and_with_an_independent_cost(small_design
     assert f"random-{cells.mean():.2f}" in comparison
     assert comparison["mseq-2-8"]["relative_to_mseq_2_8"] == 1.0
     search = report["search"]
-    gradient = [e["step"] for e in search["history"] if e["phase"] == "gradient"]
-    assert gradient == list(range(len(gradient))) and search["iterations"] == gradient[-1]
-    assert search["evaluations"] >= search["iterations"]
+    for start in range(3):
+        steps = [
+            e["step"] for e in search["history"] if e["phase"] == "gradient" and e["start"] == start
+        ]
+        assert steps == list(range(steps[0], steps[0] + len(steps))) and steps[-1] <= 20
+    assert search["evaluations"] >= len(search["history"])
 
 
 def test_svg_redraws_the_cells_at_physical_size(small_design):
@@ -345,3 +353,78 @@ def test_command_line_refuses_bad_input_in_one_line(tmp_path):
     (tmp_path / "file").write_text("x")
     result = zcam("design-mask", *SMALL_ARGV, "--out", str(tmp_path / "file"))
     assert result.returncode == 2 and "expected a folder, got a file" in result.stderr
+
+
+# The Fig. 5 geometry: 64 gaps 5–10 mm, 114 × 171 pixels of 0.0768 mm, 255 × 255 cells of
+# 0.03 mm (mseq-2-8's extent), open area 40–60 %: the settings' defaults. The suite runs the
+# fast separable design with seed 0 and 4 of the default 8 starts (its 4th start reaches
+# 0.73 × mseq-2-8's cost; benchmarks/design_mask.py runs the default design).
+FIG5_STARTS = 4
+CENTRES_MM = np.linspace([-2.0, 2.0, 5.0], [4.0, -4.0, 10.0], 5)
+
+
+@pytest.fixture(scope="module")
+def fig5_design(tmp_path_factory) -> workflow.MaskDesign:
+    out = tmp_path_factory.mktemp("fig5") / "design"
+    return workflow.design_mask(out, starts=FIG5_STARTS, moves=10)
+
+
+@pytest.mark.slow
+def test_fig5_design_costs_a_quarter_less_than_mseq_2_8_and_less_than_every_library_mask(
+    fig5_design,
+):
+    report = fig5_design.report
+    design, comparison = report["design"], report["comparison"]
+    assert report["settings"]["cells"] == [255, 255] and report["settings"]["pitch_mm"] == 0.03
+    assert 0.4 <= design["open_area"] <= 0.6
+    assert design["cost"] <= 0.75 * comparison["mseq-2-8"]["cost"]
+    for name, entry in comparison.items():
+        assert design["cost"] < entry["cost"], name
+    assert design["worst_case_abs_k"] >= comparison["mseq-2-8"]["worst_case_abs_k"]
+    assert {"pinhole", "stereo", "mseq-2-8", "mura-101", "mura-241@0.03"} <= set(comparison)
+
+
+@pytest.mark.slow
+def test_fig5_design_localizes_every_ball_as_mseq_2_8_does(fig5_design):
+    from zcam.config.profile import load_profile
+    from zcam.config.sim import RenderSettings
+    from zcam.recon.evaluate import locate_points
+    from zcam.recon.grids import inverse_gaps_mm
+    from zcam.recon.reconstruct import StackGeometry, build_problem, solve_problem
+    from zcam.sim.render import Renderer, SensorGeometry
+    from zcam.sim.scenes import spheres
+
+    mask = mask_from_settings(load_profile(fig5_design.folder / "mask.toml").mask)
+    gaps = inverse_gaps_mm(5.0, 10.0, 64)
+    renderer = Renderer(mask, SensorGeometry((114, 171), 0.0768), RenderSettings())
+    frames = np.stack([renderer.render(spheres(CENTRES_MM, 0.2, lattice_mm=0.04), g) for g in gaps])
+    sigma = frames.max() / 10 ** (71.95 / 20)
+    frames += np.random.default_rng(0).normal(0.0, sigma, frames.shape)
+    problem = build_problem(
+        frames.astype(np.float32),
+        StackGeometry.ideal(gaps, 0.0768),
+        mask,
+        depth_near_mm=5.0,
+        depth_far_mm=10.0,
+        scene_margin=0,
+    )
+    volume = solve_problem(problem, solver="fista", lambda_rel=0.003, iterations=50).volume
+    for k, report in enumerate(locate_points(volume, problem.scene, CENTRES_MM)):
+        assert report.within(lateral_voxels=1, axial_voxels=2), (k, report)
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_zcam_demo_runs_with_the_designed_mask(fig5_design, tmp_path):
+    out = tmp_path / "demo"
+    result = zcam(
+        "-q", "demo", "--quick", "--mask", str(fig5_design.folder / "mask.toml"), "--out", str(out)
+    )
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "demo.json").read_text())
+    assert summary["mask"] == "cells.png"
+    scene = (out / "profiles" / "scene.toml").read_text()
+    assert 'kind = "file"' in scene and str(fig5_design.folder / "cells.png") in scene
+    for ball in summary["balls"]:
+        dz, dy, dx = ball["offset_voxels"]
+        assert ball["found"] and abs(dy) <= 1.5 and abs(dx) <= 1.5 and abs(dz) <= 2, ball

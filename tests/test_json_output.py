@@ -120,6 +120,12 @@ INVOCATIONS: dict[Command, Callable[[Outputs], list[str]]] = {
         str(o.stack_npz()),
         *("--out", o.new("imported"), "--mask", "mseq-2-5", "--mask-pitch-mm", "0.08"),
     ],
+    ("design-mask",): lambda o: [
+        "design-mask",
+        *("--pixel-pitch-mm", "0.3", "--sensor", "12,16", "--positions", "8"),
+        *("--pitch-mm", "0.12", "--cells", "15,17", "--iterations", "10", "--moves", "2"),
+        *("--out", o.new("design")),
+    ],
     ("demo",): lambda o: ["demo"],  # the module's demo itself, see test_json_is_pure
     ("inspect",): lambda o: ["inspect", str(o.demo_dir / "scene-run")],
     ("calibrate",): lambda o: [

@@ -2,8 +2,9 @@
 
 Spectrum. K is the spectrum `zcam.recon.analysis.spectrum.kernel_spectrum` computes: the real
 FFT (lengths L = next fast length per axis) of the cell-averaged kernel k̄ of m(α/σ) (or
-m(α/σ)/σ² with fall-off) on a `KernelGrid`, under the separable Hann window, kept here as the
-unshifted half spectrum (L_z, L_y, L_x/2 + 1) with the FFT's frequency order. It is linear in the
+m(α/σ)/σ² with fall-off) on a `KernelGrid`, under the separable Hann window (or without it:
+the spectrum of the operator's kernel), kept here as the unshifted half spectrum
+(L_z, L_y, L_x/2 + 1) with the FFT's frequency order. It is linear in the
 mask's cells. For a mask of cells C (n_rows × n_cols, pitch c) and σ quadrature node q of plane
 j (`zcam.recon.kernel.sigma_nodes`), the windowed kernel plane is Σ_q A_jq · C · B_jqᵀ, where
 row i of A_jq (sparse, a few taps) holds the lengths (mm) of α_y voxel i's interval divided by σ
@@ -59,7 +60,8 @@ DTYPES = {"single": (np.float32, np.complex64), "double": (np.float64, np.comple
 
 def fft_lengths(grid: KernelGrid) -> tuple[int, int, int]:
     """The spectrum's FFT lengths: the next fast (real) length per axis, as `kernel_spectrum`."""
-    return tuple(scipy.fft.next_fast_len(n, real=True) for n in grid.shape)  # type: ignore[return-value]
+    z, y, x = (scipy.fft.next_fast_len(n, real=True) for n in grid.shape)
+    return z, y, x
 
 
 @dataclass(frozen=True)
@@ -123,7 +125,7 @@ class Band:
 
     def scatter(self, values: np.ndarray, dtype: type) -> np.ndarray:
         """A half spectrum that holds `values` at the band's points and 0 elsewhere."""
-        out = np.zeros(int(np.prod(self.shape)), dtype=dtype)
+        out: np.ndarray = np.zeros(int(np.prod(self.shape)), dtype=dtype)
         out[self.index] = values
         return out.reshape(self.shape)
 
@@ -224,6 +226,10 @@ def gauss_nodes(sigma: Axis, count: int) -> tuple[np.ndarray, np.ndarray]:
     return sigma.values[:, None] + sigma.step * unit_nodes[None, :] / 2, unit_weights / 2
 
 
+def _flat(count: int) -> np.ndarray:
+    return np.ones(count, np.float32)
+
+
 def _interval_taps(
     edges: np.ndarray, sigmas: np.ndarray, n_cells: int, pitch_mm: float
 ) -> scipy.sparse.csr_matrix:
@@ -251,6 +257,10 @@ def _interval_taps(
 class SpectrumModel:
     """K of masks of `shape` cells (rows ↔ y, columns ↔ x) of side `pitch_mm` on `grid`.
 
+    `window`: the Hann window of the analysis spectrum (default), or none: the spectrum of the
+    kernel the reconstruction's operator convolves with. `nodes`: Gauss nodes per σ voxel
+    (default: the kernel's own quadrature). `precision`: "single" or "double".
+
     `rows` (sparse, (N_σ·Q·N_αy, n_rows)) and `cols` ((N_σ·Q·N_αx, n_cols)) are the maps A and B
     of the module docstring, stacked over planes j and nodes q, the windows and the node scales
     folded into `rows`. Transforms of factors have shape (N_σ, Q, L_y) and (N_σ, Q, L_x/2 + 1).
@@ -265,6 +275,7 @@ class SpectrumModel:
         falloff: bool = False,
         precision: Precision = "single",
         nodes: int | None = None,
+        window: bool = True,
     ) -> None:
         _check_sigma(grid)
         if precision not in DTYPES:
@@ -272,19 +283,19 @@ class SpectrumModel:
         self.grid, self.shape, self.pitch_mm, self.falloff = grid, tuple(shape), pitch_mm, falloff
         self.real, self.complex = DTYPES[precision]
         self.lengths = fft_lengths(grid)
-        nodes, weights = (
+        sigmas, weights = (
             sigma_nodes(grid.sigma) if nodes is None else gauss_nodes(grid.sigma, nodes)
         )
-        self.n_nodes = nodes.shape[1]
-        scales = np.stack([_node_scales(sigmas, weights, grid, falloff) for sigmas in nodes])
-        scales *= hann(grid.sigma.count)[:, None]
-        rows = _interval_taps(grid.alpha_y.edges, nodes.ravel(), shape[0], pitch_mm)
-        row_weight = np.outer(scales.ravel(), hann(grid.alpha_y.count)).ravel()
-        self.rows = scipy.sparse.diags(row_weight) @ rows
-        cols = _interval_taps(grid.alpha_x.edges, nodes.ravel(), shape[1], pitch_mm)
-        col_weight = np.tile(hann(grid.alpha_x.count).astype(np.float64), nodes.size)
+        self.n_nodes = sigmas.shape[1]
+        scales = np.stack([_node_scales(plane, weights, grid, falloff) for plane in sigmas])
+        taper = hann if window else _flat
+        scales *= taper(grid.sigma.count)[:, None]
+        row_weight = np.outer(scales.ravel(), taper(grid.alpha_y.count)).ravel()
+        rows = _interval_taps(grid.alpha_y.edges, sigmas.ravel(), shape[0], pitch_mm)
+        self.rows = (scipy.sparse.diags(row_weight) @ rows).tocsr()
+        col_weight = np.tile(taper(grid.alpha_x.count).astype(np.float64), sigmas.size)
+        cols = _interval_taps(grid.alpha_x.edges, sigmas.ravel(), shape[1], pitch_mm)
         self.cols = (scipy.sparse.diags(col_weight) @ cols).tocsr()
-        self.rows = self.rows.tocsr()
 
     def _blocks(self, values: np.ndarray, axis: Axis) -> np.ndarray:
         return values.reshape(self.grid.sigma.count, self.n_nodes, axis.count, *values.shape[1:])

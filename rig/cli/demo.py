@@ -1,11 +1,13 @@
-"""`zcam demo [--out DIR] [--quick]`: the whole job on the bundled simulated rig, start to finish.
+"""`zcam demo [--out DIR] [--quick] [--mask FILE]`: the whole job on the bundled simulated rig.
 
 It acquires a point-source stack, calibrates the (deliberately imperfect) stage, acquires the
 paper's five 0.2 mm balls, reconstructs them (on a scene that holds every ball with 8 voxels to
 spare, which the summary states, instead of the `--scene-margin auto` default) and compares the
 volume with the simulator's truth. The profiles used are written to DIR/profiles, so every step can be rerun by hand
 (`zcam acquire DIR/profiles/scene.toml …`). `--quick` uses 16 positions and 20 iterations; the
-full demo the profile's 64 positions and its iterations. Progress and timings go to stderr;
+full demo the profile's 64 positions and its iterations. `--mask FILE` puts another mask on the
+rig: a profile snippet (.toml, such as the mask.toml of `zcam design-mask`) or a mask image
+(PNG or TIFF, one pixel per cell, at `--mask-pitch-mm`, default the rig's 0.03 mm). Progress and timings go to stderr;
 the final table and where the outputs are go to stdout.
 """
 
@@ -48,9 +50,15 @@ def _print_summary(summary: dict[str, Any]) -> None:
 
 
 def _command(args: argparse.Namespace) -> int:
-    from zcam.rig.workflows.demo import default_out, run_demo
+    from zcam.config.errors import InputError
+    from zcam.rig.workflows.demo import default_out, mask_file_settings, run_demo
 
-    summary = run_demo(args.out or default_out(), quick=args.quick, progress=not args.quiet)
+    if args.mask_pitch_mm is not None and args.mask is None:
+        raise InputError("--mask-pitch-mm: expected --mask FILE with it")
+    mask = None if args.mask is None else mask_file_settings(args.mask, args.mask_pitch_mm)
+    summary = run_demo(
+        args.out or default_out(), quick=args.quick, progress=not args.quiet, mask=mask
+    )
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -73,6 +81,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--quick",
         action="store_true",
         help=f"{QUICK_POSITIONS} positions, {QUICK_ITERATIONS} iterations",
+    )
+    parser.add_argument(
+        "--mask",
+        type=Path,
+        metavar="FILE",
+        help="another mask: a .toml with a [mask] table (zcam design-mask's mask.toml) or a PNG/TIFF "
+        "of its cells (default: the rig's mseq-2-8)",
+    )
+    parser.add_argument(
+        "--mask-pitch-mm",
+        type=float,
+        metavar="P",
+        help="cell pitch of a --mask image (default 0.03)",
     )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(func=_command)

@@ -49,8 +49,10 @@ OPTIONS = {
     "levels": "levels",
     "dynamic_range_db": "dynamic_range_db",
     "lit_voxels": "lit_voxels",
+    "window": "window",
     "start": "start",
     "seed": "seed",
+    "starts": "starts",
     "iterations": "iterations",
     "moves": "moves",
 }
@@ -165,11 +167,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     cost.add_argument(
         "--falloff", action="store_true", help="the fall-off kernel m(α/σ)/σ² (default: m(α/σ))"
     )
+    cost.add_argument(
+        "--window",
+        choices=["hann", "none"],
+        help="hann: the analysis spectrum, as zcam analyze shows it (default); none: the "
+        "reconstruction operator's",
+    )
     search = parser.add_argument_group("search")
     search.add_argument("--start", choices=["random", "mseq"], help="start (default random)")
-    search.add_argument("--seed", type=int, help="random start's seed (default 0)")
-    search.add_argument("--iterations", type=int, help="gradient iterations (default 200)")
-    search.add_argument("--moves", type=int, help="discrete moves at most (default 200)")
+    search.add_argument("--seed", type=int, help="the starts' seed (default 0)")
+    search.add_argument("--starts", type=int, help="seeded starts; the best is kept (default 8)")
+    search.add_argument("--iterations", type=int, help="gradient iterations per start (default 30)")
+    search.add_argument("--moves", type=int, help="discrete moves at most (default 100)")
     parser.add_argument(
         "--resume", action="store_true", help="continue the interrupted design of --out"
     )

@@ -1,6 +1,6 @@
 """`zcam demo`: the whole job on the bundled simulated rig, start to finish.
 
-    zcam demo [--out DIR] [--quick]
+    zcam demo [--out DIR] [--quick] [--mask FILE [--mask-pitch-mm P]]
 
 In order, each step through the same Python API as its own command:
 
@@ -20,7 +20,10 @@ reach the sensor (200 a side here, a 15× larger scene and about 5× the time pe
 a scene that has nothing out there). Its summary says which scene it used, and what `auto` would
 have been.
 
-The profiles used are written to DIR/profiles, so every step can be rerun by hand. `--quick`
+`mask` (`--mask FILE`) puts another mask on the rig, in both stacks and the reconstruction: a
+profile or profile snippet (.toml, its `[mask]` table: what `zcam design-mask` writes as
+mask.toml) or a mask image (PNG or TIFF, one pixel per cell) at `mask_pitch_mm` (default: the
+rig's mask pitch). The profiles used are written to DIR/profiles, so every step can be rerun by hand. `--quick`
 uses 16 positions and 20 iterations (for CI); the full demo the profile's 64 positions and its
 iterations. Each step's progress and timing goes to the `zcam.rig.workflows.demo` logger.
 """
@@ -38,9 +41,11 @@ import numpy as np
 
 from zcam.config import toml_text
 from zcam.config.errors import InputError
+from zcam.config.optics import FileMask, MaskSettings
 from zcam.config.profile import Profile, load_profile
 from zcam.config.sim import SpheresScene
 from zcam.recon.evaluate import locate_points
+from zcam.recon.masks import mask_from_settings
 from zcam.recon.reconstruct import auto_scene_margin
 from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows.acquire import acquire
@@ -69,11 +74,33 @@ def _quick(profile: Profile) -> Profile:
     )
 
 
-def demo_profiles(quick: bool) -> tuple[Profile, Profile]:
-    """(calibration profile, scene profile): the bundled `sim-point` and `sim` rigs."""
-    profiles = load_profile(CALIBRATION_PROFILE), load_profile(SCENE_PROFILE)
-    calibration, scene = (_quick(p) for p in profiles) if quick else profiles
+def demo_profiles(quick: bool, mask: MaskSettings | None = None) -> tuple[Profile, Profile]:
+    """(calibration profile, scene profile): the bundled `sim-point` and `sim` rigs, with
+    `mask` in place of their mask when given."""
+    calibration, scene = load_profile(CALIBRATION_PROFILE), load_profile(SCENE_PROFILE)
+    if mask is not None:
+        calibration = calibration.model_copy(update={"mask": mask})
+        scene = scene.model_copy(update={"mask": mask})
+    if quick:
+        calibration, scene = _quick(calibration), _quick(scene)
     return calibration, scene
+
+
+def mask_file_settings(path: str | Path, pitch_mm: float | None = None) -> MaskSettings:
+    """The mask of a profile or snippet (.toml), or a mask image at `pitch_mm` (default: the
+    bundled rig's pitch); the mask is read once here, so a bad file is refused before any work."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"--mask {path}: no such file")
+    if path.suffix.lower() == ".toml":
+        if pitch_mm is not None:
+            raise InputError("--mask-pitch-mm: the .toml's [mask] table sets the pitch")
+        settings = load_profile(path).mask
+    else:
+        pitch = load_profile(SCENE_PROFILE).mask.pitch_mm if pitch_mm is None else pitch_mm
+        settings = FileMask(pitch_mm=pitch, path=path.resolve())
+    mask_from_settings(settings)
+    return settings
 
 
 def _write_profile(profile: Profile, path: Path) -> Path:
@@ -161,7 +188,13 @@ def evaluate_against_truth(volume_dir: Path, profile: Profile) -> list[dict[str,
     ]
 
 
-def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> dict[str, Any]:
+def run_demo(
+    out: str | Path,
+    *,
+    quick: bool = False,
+    progress: bool = True,
+    mask: MaskSettings | None = None,
+) -> dict[str, Any]:
     """Run the demo's five steps into the new folder `out` and return its summary.
 
     Parameters
@@ -172,14 +205,16 @@ def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> 
         16 positions and 20 iterations instead of the profile's.
     progress
         Show progress bars on stderr.
+    mask
+        The mask to put on the rig (`mask_file_settings`), instead of its mseq-2-8.
     """
     out = Path(out)
     if out.exists():
         raise InputError(f"{out}: already exists; choose another folder or remove it")
+    calibration_profile, scene_profile = demo_profiles(quick, mask)
     out.mkdir(parents=True)
     profiles = out / "profiles"
     profiles.mkdir()
-    calibration_profile, scene_profile = demo_profiles(quick)
     calibration_toml = _write_profile(calibration_profile, profiles / "calibration.toml")
     scene_toml = _write_profile(scene_profile, profiles / "scene.toml")
     paths = {
@@ -228,6 +263,7 @@ def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> 
     summary = {
         "out": str(out),
         "quick": quick,
+        "mask": mask_from_settings(scene_profile.mask).name,
         "timings_s": timings,
         "total_s": sum(timings.values()),
         "scene": scene,

@@ -217,6 +217,8 @@ def save_checkpoint(state: SearchState, settings: DesignSettings, path: Path) ->
         "phase": state.phase,
         "reference_cost": state.reference_cost,
         "cost": state.cost,
+        "start": state.start,
+        "best_cost": state.best_cost if state.best_x is not None else None,
         "iterations": state.iterations,
         "moves": state.moves,
         "evaluations": state.evaluations,
@@ -225,7 +227,8 @@ def save_checkpoint(state: SearchState, settings: DesignSettings, path: Path) ->
     }
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as handle:
-        np.savez(handle, x=state.x, meta=np.array(json.dumps(meta)))
+        best = state.best_x if state.best_x is not None else np.zeros(0)
+        np.savez(handle, x=state.x, best_x=best, meta=np.array(json.dumps(meta)))
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
@@ -236,6 +239,7 @@ def load_checkpoint(path: Path, settings: DesignSettings) -> SearchState:
     try:
         with np.load(path) as archive:
             x = np.asarray(archive["x"], np.float64)
+            best_x = np.asarray(archive["best_x"], np.float64)
             meta = json.loads(str(archive["meta"]))
     except (OSError, ValueError, KeyError) as error:
         raise InputError(f"{path}: cannot read the saved design ({error})") from None
@@ -252,7 +256,10 @@ def load_checkpoint(path: Path, settings: DesignSettings) -> SearchState:
         x,
         reference_cost=meta["reference_cost"],
         cost=meta["cost"],
+        start=meta["start"],
         iterations=meta["iterations"],
+        best_x=best_x if meta["best_cost"] is not None else None,
+        best_cost=meta["best_cost"] if meta["best_cost"] is not None else math.inf,
         moves=meta["moves"],
         evaluations=meta["evaluations"],
         elapsed_s=meta["elapsed_s"],
@@ -304,13 +311,19 @@ def _mtf_numbers(spectrum: Any, extent_radius_mm: float) -> dict[str, Any]:
 
 
 def evaluate_masks(
-    masks: list[Mask], grid: KernelGrid, cost: design_cost.WienerCost, falloff: bool
+    masks: list[Mask], grid: KernelGrid, cost: design_cost.WienerCost, settings: DesignSettings
 ) -> dict[str, dict[str, Any]]:
     """Cost, cost relative to mseq-2-8's, worst-case |K| and open area of each mask, on the
     kernel's own quadrature; with the half spectrum under "spectrum" (dropped from the report)."""
     numbers: dict[str, dict[str, Any]] = {}
     for mask in masks:
-        model = design_cost.SpectrumModel(grid, mask.shape, mask.pitch_mm, falloff=falloff)
+        model = design_cost.SpectrumModel(
+            grid,
+            mask.shape,
+            mask.pitch_mm,
+            falloff=settings.falloff,
+            window=settings.window == "hann",
+        )
         half = model.cells(mask.cells)
         values = cost.band.values(half)
         numbers[mask.name] = {
@@ -337,31 +350,52 @@ def search_task(settings: DesignSettings) -> tuple[SearchTask, dict[str, Any]]:
         int(np.prod(scene.shape)),
         design_cost.kernel_level(grid, settings.falloff),
     )
+    window = settings.window == "hann"
     model = design_cost.SpectrumModel(
         grid,
         settings.cells,
         settings.pitch_mm,
         falloff=settings.falloff,
         nodes=mask_design.SEARCH_NODES,
+        window=window,
     )
     structure = (
         mask_design.SeparableDesign
         if settings.structure == "separable"
         else mask_design.GeneralDesign
     )
+    cost = design_cost.WienerCost(band, noise)
+    reference = mask_from_name("mseq-2-8")
+    reference_model = design_cost.SpectrumModel(
+        grid,
+        reference.shape,
+        reference.pitch_mm,
+        falloff=settings.falloff,
+        nodes=mask_design.SEARCH_NODES,
+        window=window,
+    )
+    baseline = cost.value(band.values(reference_model.cells(reference.cells)))
+    design = structure(model, band)
     task = mask_design.SearchTask(
-        structure(model, band),
-        design_cost.WienerCost(band, noise),
+        design,
+        cost,
         settings.open_area,
         settings.min_feature_cells,
         settings.levels == "binary",
         settings.iterations,
         settings.moves,
+        start_point=lambda k: design.initial(
+            np.random.default_rng([settings.seed, k]), settings.start
+        ),
+        starts=settings.starts,
+        baseline=(reference.name, baseline),
     )
     about = {
         "definition": "C = Σ_band w/(|K|²/σ² + 1/P): the Wiener estimate's expected squared "
         "error over |f_z| ≤ a|f_x| + b|f_y|, ρ ≤ ρ_max (DESIGN.md §3)",
-        "spectrum": "Hann-windowed kernel of m(α/σ)" + ("/σ²" if settings.falloff else ""),
+        "spectrum": ("Hann-windowed " if window else "unwindowed ")
+        + "kernel of m(α/σ)"
+        + ("/σ²" if settings.falloff else ""),
         "kernel_shape": list(grid.shape),
         "scene_shape": list(scene.shape),
         "band_points": band.count,
@@ -373,11 +407,6 @@ def search_task(settings: DesignSettings) -> tuple[SearchTask, dict[str, Any]]:
         "search_nodes_per_sigma_voxel": mask_design.SEARCH_NODES,
     }
     return task, about
-
-
-def _start(task: SearchTask, settings: DesignSettings) -> SearchState:
-    rng = np.random.default_rng(settings.seed)
-    return mask_design.start_state(task, task.design.initial(rng, settings.start))
 
 
 def _prepare_work(out: Path, settings: DesignSettings, *, resume: bool, overwrite: bool):
@@ -426,7 +455,7 @@ def design_mask(
     **options
         Any field of `zcam.config.design.DesignSettings` (pitch_mm, cells, open_area,
         min_feature_mm, structure, levels, dynamic_range_db, lit_voxels, falloff, start, seed,
-        iterations, moves) or of `DesignRig` (pixel_pitch_mm, sensor_shape, gap_near_mm,
+        starts, iterations, moves) or of `DesignRig` (pixel_pitch_mm, sensor_shape, gap_near_mm,
         gap_far_mm, n_positions, depth_near_mm, depth_far_mm).
 
     Returns
@@ -445,7 +474,7 @@ def design_mask(
     task, about = search_task(settings)
     work, state = _prepare_work(out, settings, resume=resume, overwrite=overwrite)
     if state is None:
-        state = _start(task, settings)
+        state = mask_design.start_state(task)
     work.mkdir(exist_ok=True)
     state = mask_design.search(
         task,
@@ -467,7 +496,7 @@ def _report(settings, about, task, state, mask: Mask, folder: Path) -> dict[str,
 
     _, _, grid = grids(settings.rig)
     masks = [mask, *comparison_masks(settings, float(mask.cells.mean()))]
-    numbers = evaluate_masks(masks, grid, task.cost, settings.falloff)
+    numbers = evaluate_masks(masks, grid, task.cost, settings)
     numbers["design"]["design"] = True
     spectra = {name: _spectrum(*numbers[name].pop("spectrum")) for name in ("design", "mseq-2-8")}
     for entry in numbers.values():
