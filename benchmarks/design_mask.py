@@ -64,8 +64,8 @@ def evaluation_rates() -> None:
     print(f"kernel spectrum of mseq-2-8 (kernel {grid.shape}): {unit:.3f} s  [{load()}]")
     print(
         f"separable cost evaluation: {evaluation:.3f} s ({1 / evaluation:.2f}/s, "
-        f"{unit / evaluation:.1f} per kernel spectrum); with gradient {gradient:.3f} s "
-        f"({unit / gradient:.1f} per kernel spectrum)"
+        f"{unit / evaluation:.2f} in the time of one kernel spectrum); with its gradient "
+        f"{gradient:.3f} s ({unit / gradient:.2f} in that time)"
     )
     for side in (63, 127, 255):
         model = design_cost.SpectrumModel(
@@ -77,8 +77,8 @@ def evaluation_rates() -> None:
         seconds = best_time_s(lambda y=y, g=general: task.cost(g.band_values(y)), 1)
         both = best_time_s(lambda y=y, g=general: g.gradient(y, task.cost(g.band_values(y))[1]), 1)
         print(
-            f"general {side}² cells: evaluation {seconds:.2f} s, with gradient {both:.2f} s "
-            f"({unit / both:.2f} per kernel spectrum)  [{load()}]"
+            f"general {side}² cells: evaluation {seconds:.2f} s, with its gradient {both:.2f} s "
+            f"({unit / both:.2f} in the time of one kernel spectrum)  [{load()}]"
         )
 
 
@@ -89,8 +89,9 @@ def whole_design(folder: Path, iterations: int | None, moves: int | None) -> Mas
     report = result.report
     search = report["search"]
     print(
-        f"whole separable design: {seconds:.1f} s (target ≤ 600 s): {search['iterations']} "
-        f"iterations, {search['moves']} moves, {search['evaluations']} evaluations "
+        f"whole separable design: {seconds:.1f} s (target ≤ 600 s): {search['starts']} starts, "
+        f"{search['iterations']} gradient iterations, {search['moves']} moves, "
+        f"{search['evaluations']} evaluations "
         f"({search['evaluations_per_s']:.2f}/s)  [{load()}]"
     )
     print(f"design: {report['design']['summary']}")

@@ -34,10 +34,18 @@ def cost_figure(
     bars.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
     bars.set(ylabel="Wiener cost / mseq-2-8's", title="design cost inside the band")
     for phase, colour in (("gradient", "tab:blue"), ("moves", "tab:orange")):
-        points = [(h["seconds"], h["cost"]) for h in history if h["phase"] == phase]
-        if points:
+        starts = sorted({h["start"] for h in history if h["phase"] == phase})
+        for number, start in enumerate(starts):
+            points = [
+                (h["seconds"], h["cost"])
+                for h in history
+                if (h["phase"], h["start"]) == (phase, start)
+            ]
             seconds, costs = zip(*points, strict=True)
-            line.plot(seconds, costs, ".-", color=colour, label=phase, ms=3)
+            label = (phase if phase == "moves" else "gradient, per start") if number == 0 else None
+            line.plot(seconds, costs, ".-", color=colour, label=label, ms=3, lw=1)
+    line.axhline(comparison["mseq-2-8"]["cost"], color="k", lw=0.8, ls="--", label="mseq-2-8")
+    line.set_yscale("log")
     line.set(xlabel="search time (s)", ylabel="cost", title="cost per iteration and move")
     line.legend()
     fig.savefig(path, dpi=90)
@@ -103,7 +111,9 @@ def spectrum_figure(
 
 
 def mtf_figure(curves: dict[str, dict[str, Any]], path: Path) -> None:
-    """Lateral MTF(ρ) and axial MTF(f_z) of each mask, log-log, with the fitted slopes."""
+    """Lateral MTF(ρ) and axial MTF(f_z) of each mask on the kernel grid (`recon.analysis.mtf`:
+    the sampled spectrum's marginals, as analysis.json's "measurement_grid"), log-log, with the
+    fitted slopes; `zcam analyze` gives the continuous kernel's."""
     fig = _figure((11, 4.5))
     axes = fig.subplots(1, 2)
     for name, curve in curves.items():
@@ -120,8 +130,14 @@ def mtf_figure(curves: dict[str, dict[str, Any]], path: Path) -> None:
                 lw=1.2,
                 label=f"{name}: slope {fit['value']:.2f} on [{fit['range'][0]:.3g}, {fit['range'][1]:.3g}]",
             )
-    axes[0].set(xlabel="ρ (cycles per unit p̃)", ylabel="MTF (normalized)", title="lateral MTF(ρ)")
-    axes[1].set(xlabel="f_z (mm)", ylabel="MTF (normalized)", title="axial MTF(f_z)")
+    axes[0].set(
+        xlabel="ρ (cycles per unit p̃)",
+        ylabel="MTF (normalized)",
+        title="lateral MTF(ρ) on the kernel grid",
+    )
+    axes[1].set(
+        xlabel="f_z (mm)", ylabel="MTF (normalized)", title="axial MTF(f_z) on the kernel grid"
+    )
     for axis in axes:
         axis.legend(fontsize=8)
     fig.savefig(path, dpi=90)

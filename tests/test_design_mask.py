@@ -428,3 +428,30 @@ def test_zcam_demo_runs_with_the_designed_mask(fig5_design, tmp_path):
     for ball in summary["balls"]:
         dz, dy, dx = ball["offset_voxels"]
         assert ball["found"] and abs(dy) <= 1.5 and abs(dx) <= 1.5 and abs(dz) <= 2, ball
+
+
+def test_demo_refuses_a_mask_it_cannot_use_before_any_work(tmp_path):
+    (tmp_path / "notes.txt").write_text("not an image")
+    for argv, words in (
+        (["--mask", str(tmp_path / "absent.png")], "--mask"),
+        (["--mask", str(tmp_path / "notes.txt")], "cannot read as an image"),
+        (["--mask-pitch-mm", "0.03"], "--mask-pitch-mm: expected --mask FILE with it"),
+    ):
+        result = zcam("demo", "--quick", *argv, "--out", str(tmp_path / "demo"))
+        assert result.returncode == 2 and words in result.stderr, result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "demo").exists()
+
+
+def test_a_grey_general_design_through_the_api(tmp_path):
+    result = workflow.design_mask(
+        tmp_path / "grey", **SMALL, structure="general", levels="grey", starts=1, iterations=10
+    )
+    cells = result.cells
+    assert cells.shape == (15, 17) and 0 <= cells.min() and cells.max() <= 1
+    assert not np.all((cells == 0) | (cells == 1))  # grey: no binarization
+    assert np.allclose(
+        read_mask_image(tmp_path / "grey" / "cells.png"), cells / cells.max(), atol=1e-4
+    )
+    search = result.report["search"]
+    assert search["moves"] == 0 and result.report["design"]["cost"] < search["start_cost"]

@@ -7,8 +7,8 @@ volume with the simulator's truth. The profiles used are written to DIR/profiles
 (`zcam acquire DIR/profiles/scene.toml …`). `--quick` uses 16 positions and 20 iterations; the
 full demo the profile's 64 positions and its iterations. `--mask FILE` puts another mask on the
 rig: a profile snippet (.toml, such as the mask.toml of `zcam design-mask`) or a mask image
-(PNG or TIFF, one pixel per cell, at `--mask-pitch-mm`, default the rig's 0.03 mm). Progress and timings go to stderr;
-the final table and where the outputs are go to stdout.
+(PNG or TIFF, one pixel per cell, at `--mask-pitch-mm`, default the rig's 0.03 mm). Progress
+and timings go to stderr; the final table and where the outputs are go to stdout.
 """
 
 from __future__ import annotations

@@ -1,13 +1,15 @@
 """`zcam design-mask --out DIR`: design a mask for a rig's 3D resolution (paper §6).
 
-The work is `zcam.rig.workflows.design_mask.design_mask`; this module parses the options into
-its keywords (`zcam.config.design.DesignSettings`' fields), which validates them before any
-work (one line per bad field, exit 2). The rig is `--profile`'s (sensor, plan gaps, recon
-depths, and its mask's pitch and cells as the design's defaults) or the paper's Fig. 5
-configuration, with any number given here on top. A summary (the design's cost against
-mseq-2-8's and every library mask's) goes to stdout, or report.json with `--json`; progress
-(each gradient round and move) to stderr unless `-q`. An interrupted design continues with
-`--resume`.
+Searches binary masks of the given cell size for the lowest expected Wiener reconstruction
+error over the band of the 3D spectrum the rig reaches (docs/DESIGN.md §3), under the open-area
+bounds and the smallest feature. The rig is --profile's (sensor, plan gaps, recon depths; its
+mask's pitch and cells are the defaults) or the paper's Fig. 5 rig with mseq-2-8's 255 × 255
+cells of 0.03 mm, with any number given here on top. DIR gets cells.npy, cells.png (one pixel
+per cell), mask.svg (mm), mask.toml (a [mask] table of kind "file") and report.json with
+cost.png, spectrum.png and mtf.png. A summary (the cost against mseq-2-8's and every library
+mask's) goes to stdout, or report.json with --json; progress to stderr unless -q. An
+interrupted design continues with --resume. Invalid options are refused before any work, one
+line per field (exit 2); the options are `zcam.config.design.DesignSettings`' fields.
 """
 
 from __future__ import annotations
@@ -83,7 +85,8 @@ def _print_summary(report: dict[str, Any], folder: Path) -> None:
         )
     search = report["search"]
     print(
-        f"search: {search['iterations']} gradient iterations, {search['moves']} moves, "
+        f"search: {search['starts']} starts, {search['iterations']} gradient iterations, "
+        f"{search['moves']} moves, "
         f"{search['evaluations']} cost evaluations in {search['seconds']:.1f} s"
     )
     print(f"outputs in {folder}/: {', '.join(report['outputs'])}, report.json")

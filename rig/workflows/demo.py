@@ -20,18 +20,19 @@ reach the sensor (200 a side here, a 15× larger scene and about 5× the time pe
 a scene that has nothing out there). Its summary says which scene it used, and what `auto` would
 have been.
 
-`mask` (`--mask FILE`) puts another mask on the rig, in both stacks and the reconstruction: a
-profile or profile snippet (.toml, its `[mask]` table: what `zcam design-mask` writes as
-mask.toml) or a mask image (PNG or TIFF, one pixel per cell) at `mask_pitch_mm` (default: the
-rig's mask pitch). The profiles used are written to DIR/profiles, so every step can be rerun by hand. `--quick`
-uses 16 positions and 20 iterations (for CI); the full demo the profile's 64 positions and its
-iterations. Each step's progress and timing goes to the `zcam.rig.workflows.demo` logger.
+`mask` (`--mask FILE`, `mask_file_settings`) puts another mask on the rig, in both stacks and
+the reconstruction: the `[mask]` table of a profile or profile snippet (.toml: what
+`zcam design-mask` writes as mask.toml) or a mask image (PNG or TIFF, one pixel per cell) at
+`--mask-pitch-mm` (default: the rig's mask pitch). The profiles used are written to
+DIR/profiles, so every step can be rerun by hand. `--quick` uses 16 positions and 20
+iterations (for CI); the full demo the profile's 64 positions and its iterations. Each step's progress and timing goes to the `zcam.rig.workflows.demo` logger.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -98,6 +99,8 @@ def mask_file_settings(path: str | Path, pitch_mm: float | None = None) -> MaskS
         settings = load_profile(path).mask
     else:
         pitch = load_profile(SCENE_PROFILE).mask.pitch_mm if pitch_mm is None else pitch_mm
+        if not (math.isfinite(pitch) and pitch > 0):
+            raise InputError(f"--mask-pitch-mm: expected a finite pitch > 0 mm, got {pitch}")
         settings = FileMask(pitch_mm=pitch, path=path.resolve())
     mask_from_settings(settings)
     return settings

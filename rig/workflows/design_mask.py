@@ -528,7 +528,10 @@ def _report(settings, about, task, state, mask: Mask, folder: Path) -> dict[str,
             for name, curve in curves.items()
         },
         "search": {
-            "iterations": state.iterations,
+            "starts": settings.starts,
+            "iterations": sum(
+                1 for entry in state.history if entry["phase"] == "gradient" and entry["step"] > 0
+            ),
             "moves": state.moves,
             "evaluations": state.evaluations,
             "seconds": state.elapsed_s,
