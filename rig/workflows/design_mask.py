@@ -311,7 +311,7 @@ def _mtf_numbers(spectrum: Any, extent_radius_mm: float) -> dict[str, Any]:
 
 
 def evaluate_masks(
-    masks: list[Mask], grid: KernelGrid, cost: design_cost.WienerCost, settings: DesignSettings
+    masks: list[Mask], grid: KernelGrid, task: SearchTask, settings: DesignSettings
 ) -> dict[str, dict[str, Any]]:
     """Cost, cost relative to mseq-2-8's, worst-case |K| and open area of each mask, on the
     kernel's own quadrature; with the half spectrum under "spectrum" (dropped from the report)."""
@@ -325,9 +325,9 @@ def evaluate_masks(
             window=settings.window == "hann",
         )
         half = model.cells(mask.cells)
-        values = cost.band.values(half)
+        values = task.design.band.values(half)
         numbers[mask.name] = {
-            "cost": cost.value(values),
+            "cost": task.cost(values)[0],
             "worst_case_abs_k": design_cost.worst_case(values),
             "open_area": float(mask.cells.mean()),
             "pitch_mm": mask.pitch_mm,
@@ -454,8 +454,8 @@ def design_mask(
         Called with one line of text per gradient round and move.
     **options
         Any field of `zcam.config.design.DesignSettings` (pitch_mm, cells, open_area,
-        min_feature_mm, structure, levels, dynamic_range_db, lit_voxels, falloff, start, seed,
-        starts, iterations, moves) or of `DesignRig` (pixel_pitch_mm, sensor_shape, gap_near_mm,
+        min_feature_mm, structure, levels, dynamic_range_db, lit_voxels, falloff, window,
+        start, seed, starts, iterations, moves) or of `DesignRig` (pixel_pitch_mm, sensor_shape, gap_near_mm,
         gap_far_mm, n_positions, depth_near_mm, depth_far_mm).
 
     Returns
@@ -490,13 +490,20 @@ def design_mask(
     return MaskDesign(cells, mask, report, out)
 
 
-def _report(settings, about, task, state, mask: Mask, folder: Path) -> dict[str, Any]:
+def _report(
+    settings: DesignSettings,
+    about: dict[str, Any],
+    task: SearchTask,
+    state: SearchState,
+    mask: Mask,
+    folder: Path,
+) -> dict[str, Any]:
     """Evaluate the design and the library masks, write every output into `folder`."""
     from zcam.recon import design_figures
 
     _, _, grid = grids(settings.rig)
     masks = [mask, *comparison_masks(settings, float(mask.cells.mean()))]
-    numbers = evaluate_masks(masks, grid, task.cost, settings)
+    numbers = evaluate_masks(masks, grid, task, settings)
     numbers["design"]["design"] = True
     spectra = {name: _spectrum(*numbers[name].pop("spectrum")) for name in ("design", "mseq-2-8")}
     for entry in numbers.values():
