@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 MAX_LAPLACIAN_PIXELS = 1024
 
 
-def _figure(size_in: tuple[float, float]) -> Figure:
+def blank_figure(size_in: tuple[float, float]) -> Figure:
     """A constrained-layout figure of `size_in` inches, outside pyplot (saved, never shown)."""
     from matplotlib.figure import Figure
 
@@ -53,7 +53,7 @@ def figure_3(analysis: MaskAnalysis, path: Path) -> None:
     """Mask, Laplacian, Radon transform, ψ–f_z slices at ρ0 (measured, predicted), butterfly map."""
     mask, spectrum = analysis.mask, analysis.spectrum
     radius = mask.support_radius_mm
-    fig = _figure((15, 9))
+    fig = blank_figure((15, 9))
     axes = fig.subplots(2, 3)
     half_y, half_x = mask.half_extent_mm
     axes[0, 0].imshow(
@@ -140,7 +140,7 @@ def _mtf_panel(
 
 def figure_4(analysis: MaskAnalysis, path: Path) -> None:
     """Lateral and axial MTFs on log-log axes with their fits and the reference slopes."""
-    fig = _figure((11, 4.5))
+    fig = blank_figure((11, 4.5))
     axes = fig.subplots(1, 2)
     rho, lateral = analysis.lateral_curve
     f_z, axial = analysis.axial_curve
@@ -165,7 +165,7 @@ def coverage_figure(coverage: dict[str, dict[str, float]], path: Path) -> None:
     """Grouped bars: spectrum coverage per mask for each frame set (single, K frames, full)."""
     masks = list(coverage)
     labels = list(next(iter(coverage.values())))
-    fig = _figure((2 + 1.8 * len(masks), 4))
+    fig = blank_figure((2 + 1.8 * len(masks), 4))
     axis = fig.subplots()
     width = 0.8 / len(labels)
     for index, label in enumerate(labels):

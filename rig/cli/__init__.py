@@ -44,6 +44,7 @@ COMMANDS = (
     "reconstruct",
     "resolution",
     "analyze",
+    "design_mask",
     "cache",
     "sim",
 )
