@@ -54,6 +54,7 @@ _EXPORTS = {
     "open_volume": "zcam.rig.storage.volumes",
     "analyze": "zcam.recon.analysis",
     "open_stage": "zcam.rig.workflows.stage",
+    "design_mask": "zcam.rig.workflows.design_mask",
     "load_profile": "zcam.config.profile",
     "Profile": "zcam.config.profile",
     "ZcamError": "zcam.config.errors",

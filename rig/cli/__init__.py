@@ -45,6 +45,7 @@ COMMANDS = (
     "reconstruct",
     "resolution",
     "analyze",
+    "design_mask",
     "cache",
     "sim",
 )

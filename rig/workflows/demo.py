@@ -1,6 +1,6 @@
 """`zcam demo`: the whole job on the bundled simulated rig, start to finish.
 
-    zcam demo [--out DIR] [--quick]
+    zcam demo [--out DIR] [--quick] [--mask FILE [--mask-pitch-mm P]]
 
 In order, each step through the same Python API as its own command:
 
@@ -20,15 +20,19 @@ bundled rig) instead of the command's default `auto`, the field the measurement 
 there). Its summary says which scene it used, and what `auto` would have been (its larger
 margin of the two axes).
 
-The profiles used are written to DIR/profiles, so every step can be rerun by hand. `--quick`
-uses 16 positions and 20 iterations (for CI); the full demo the profile's 64 positions and its
-iterations. Each step's progress and timing goes to the `zcam.rig.workflows.demo` logger.
+`mask` (`--mask FILE`, `mask_file_settings`) puts another mask on the rig, in both stacks and
+the reconstruction: the `[mask]` table of a profile or profile snippet (.toml: what
+`zcam design-mask` writes as mask.toml) or a mask image (PNG or TIFF, one pixel per cell) at
+`--mask-pitch-mm` (default: the rig's mask pitch). The profiles used are written to
+DIR/profiles, so every step can be rerun by hand. `--quick` uses 16 positions and 20
+iterations (for CI); the full demo the profile's 64 positions and its iterations. Each step's progress and timing goes to the `zcam.rig.workflows.demo` logger.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -38,10 +42,12 @@ import numpy as np
 
 from zcam.config import toml_text
 from zcam.config.errors import InputError
+from zcam.config.optics import FileMask, MaskSettings
 from zcam.config.profile import Profile, load_profile
 from zcam.config.recon import ReconOptions
 from zcam.config.sim import SpheresScene
 from zcam.recon.evaluate import locate_points
+from zcam.recon.masks import mask_from_settings
 from zcam.recon.reconstruct import scene_margins
 from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows.acquire import acquire
@@ -70,11 +76,35 @@ def _quick(profile: Profile) -> Profile:
     )
 
 
-def demo_profiles(quick: bool) -> tuple[Profile, Profile]:
-    """(calibration profile, scene profile): the bundled `sim-point` and `sim` rigs."""
-    profiles = load_profile(CALIBRATION_PROFILE), load_profile(SCENE_PROFILE)
-    calibration, scene = (_quick(p) for p in profiles) if quick else profiles
+def demo_profiles(quick: bool, mask: MaskSettings | None = None) -> tuple[Profile, Profile]:
+    """(calibration profile, scene profile): the bundled `sim-point` and `sim` rigs, with
+    `mask` in place of their mask when given."""
+    calibration, scene = load_profile(CALIBRATION_PROFILE), load_profile(SCENE_PROFILE)
+    if mask is not None:
+        calibration = calibration.model_copy(update={"mask": mask})
+        scene = scene.model_copy(update={"mask": mask})
+    if quick:
+        calibration, scene = _quick(calibration), _quick(scene)
     return calibration, scene
+
+
+def mask_file_settings(path: str | Path, pitch_mm: float | None = None) -> MaskSettings:
+    """The mask of a profile or snippet (.toml), or a mask image at `pitch_mm` (default: the
+    bundled rig's pitch); the mask is read once here, so a bad file is refused before any work."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"--mask {path}: no such file")
+    if path.suffix.lower() == ".toml":
+        if pitch_mm is not None:
+            raise InputError("--mask-pitch-mm: the .toml's [mask] table sets the pitch")
+        settings = load_profile(path).mask
+    else:
+        pitch = load_profile(SCENE_PROFILE).mask.pitch_mm if pitch_mm is None else pitch_mm
+        if not (math.isfinite(pitch) and pitch > 0):
+            raise InputError(f"--mask-pitch-mm: expected a finite pitch > 0 mm, got {pitch}")
+        settings = FileMask(pitch_mm=pitch, path=path.resolve())
+    mask_from_settings(settings)
+    return settings
 
 
 def _write_profile(profile: Profile, path: Path) -> Path:
@@ -162,7 +192,13 @@ def evaluate_against_truth(volume_dir: Path, profile: Profile) -> list[dict[str,
     ]
 
 
-def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> dict[str, Any]:
+def run_demo(
+    out: str | Path,
+    *,
+    quick: bool = False,
+    progress: bool = True,
+    mask: MaskSettings | None = None,
+) -> dict[str, Any]:
     """Run the demo's five steps into the new folder `out` and return its summary.
 
     Parameters
@@ -173,14 +209,16 @@ def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> 
         16 positions and 20 iterations instead of the profile's.
     progress
         Show progress bars on stderr.
+    mask
+        The mask to put on the rig (`mask_file_settings`), instead of its mseq-2-8.
     """
     out = Path(out)
     if out.exists():
         raise InputError(f"{out}: already exists; choose another folder or remove it")
+    calibration_profile, scene_profile = demo_profiles(quick, mask)
     out.mkdir(parents=True)
     profiles = out / "profiles"
     profiles.mkdir()
-    calibration_profile, scene_profile = demo_profiles(quick)
     calibration_toml = _write_profile(calibration_profile, profiles / "calibration.toml")
     scene_toml = _write_profile(scene_profile, profiles / "scene.toml")
     paths = {
@@ -229,6 +267,7 @@ def run_demo(out: str | Path, *, quick: bool = False, progress: bool = True) -> 
     summary = {
         "out": str(out),
         "quick": quick,
+        "mask": mask_from_settings(scene_profile.mask).name,
         "timings_s": timings,
         "total_s": sum(timings.values()),
         "scene": scene,
