@@ -21,20 +21,14 @@ import contextlib
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Union
+from typing import TYPE_CHECKING, Any
 
 import pydantic
-from pydantic import Field, model_validator
-from pydantic.fields import FieldInfo
+from pydantic import model_validator
 
 from zcam.config.arguments import as_path
 from zcam.config.base import Settings, Text
-from zcam.config.camera import (
-    CAMERA_BACKENDS,
-    CameraBlock,
-    SimCamera,
-    on_camera_registered,
-)
+from zcam.config.camera import CAMERA_BACKENDS, CameraBlock, SimCamera
 from zcam.config.errors import InputError
 from zcam.config.messages import validation_lines
 from zcam.config.optics import GeometrySettings, MaskSettings, MSequenceMask, SensorSettings
@@ -42,24 +36,19 @@ from zcam.config.plan import PlanSettings
 from zcam.config.recon import ReconSettings
 from zcam.config.sim import SimSettings
 from zcam.config.stage import (
+    STAGE_BACKENDS,
     GrblStage,
-    StageSettings,
+    StageBlock,
     check_homing_geometry,
     default_sim_home_direction,
 )
 
-
-def camera_settings_type() -> Any:
-    """The `[camera]` block's type: the settings models of every registered camera backend,
-    told apart by `kind`."""
-    models = tuple(backend.settings for backend in CAMERA_BACKENDS.values())
-    return Annotated[Union[models], Field(discriminator="kind")]  # noqa: UP007
-
-
 if TYPE_CHECKING:
     CameraSettings = CameraBlock
+    StageSettings = StageBlock
 else:
-    CameraSettings = camera_settings_type()
+    CameraSettings = CAMERA_BACKENDS.block()
+    StageSettings = STAGE_BACKENDS.block()
 
 PROFILE_DIR = Path(__file__).parent / "profiles"
 MAX_PROFILE_BYTES = 8 * 1024 * 1024
@@ -86,8 +75,9 @@ class Profile(Settings):
     darks), `stage` (controller kind, port, soft limits, homing), `camera`, `sim` (the
     simulated rig's scene, noise and imperfections; None on a bench) and `recon` (defaults of
     `zcam.reconstruct`: depth range, solver, λ, iterations, binning, scene field).
-    `model_dump(mode="json")` is the form a run record keeps; `model_copy(update=...)` changes a
-    block (validated again by `validate_profile`).
+    `[stage]` and `[camera]` are validated by the model their `kind` names in the stage and
+    camera registries (config.registry). `model_dump(mode="json")` is the form a run record
+    keeps; `model_copy(update=...)` changes a block (validated again by `validate_profile`).
     """
 
     description: Text = ""
@@ -127,17 +117,6 @@ class Profile(Settings):
     def frame_pixel_pitch_mm(self) -> float:
         """The pitch (mm) of the pixels the camera delivers: the sensor's, times its binning."""
         return self.sensor.pixel_pitch_mm * self.camera.frame_binning()
-
-
-def _rebuild_camera_field() -> None:
-    """Accept a camera kind registered after this module was loaded (`register_camera`)."""
-    Profile.model_fields["camera"] = FieldInfo.from_annotated_attribute(
-        camera_settings_type(), SimCamera()
-    )
-    Profile.model_rebuild(force=True)
-
-
-on_camera_registered(_rebuild_camera_field)
 
 
 def bundled_profiles() -> list[str]:

@@ -10,7 +10,8 @@ camera opens before the stage homes, and frames of another shape or bit depth th
 profile's `[sensor]` are refused then (`check_camera_frames`), before anything moves. The
 virtual camera with an emulator served on a pty by `zcam sim serve` (another process) renders at
 the stage's read-back (that emulator has ideal mechanics), so a bench profile can be tried end
-to end on it; with a real stage it is refused (`check_sim_camera`).
+to end on it, and so does it at a software-only stage backend's (`simulated`); with a real
+stage it is refused (`check_sim_camera`).
 
 It sits above both the factory (rig.devices.factory: each device built from its block) and the
 simulated rig (rig.devices.simulated, built from the factory's emulated stage and the virtual
@@ -57,7 +58,7 @@ def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
     controller loses its position whenever its port opens (as an Arduino does), so a simulated
     stage is homed whenever its driver says it needs to be; a bench stage only when asked.
     """
-    check_sim_camera(profile.camera.kind, profile.stage.port)
+    check_sim_camera(profile.camera.kind, profile.stage)
     check_acquire_reference(profile.stage)
     renders_at_stage = camera_backend(profile.camera.kind).renders_at_stage
     if profile.stage.is_sim and renders_at_stage:

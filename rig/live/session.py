@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from zcam.config.base import MAX_SECONDS
+from zcam.config.camera import camera_backend
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile
 from zcam.rig.devices.camera import Camera
@@ -41,12 +42,14 @@ class LiveSession:
 
     def __init__(self, profile: Profile, profile_name: str, max_fps: float = 30.0) -> None:
         settings = profile.stage
-        if not settings.is_sim and not is_owned_port(settings.port):
+        port = getattr(settings, "port", None)
+        if not settings.is_sim and (port is None or not is_owned_port(port)):
+            got = repr(port) if port is not None else f"the stage of {settings.device_label}"
             raise InputError(
                 f"stage.port: zcam live reaches a serial device through its owner (/dev/ttyUSB0, "
-                f"a pty of zcam sim serve) or the emulator ('sim'), got {settings.port!r}"
+                f"a pty of zcam sim serve) or the emulator ('sim'), got {got}"
             )
-        check_sim_camera(profile.camera.kind, settings.port)
+        check_sim_camera(profile.camera.kind, settings)
         self.profile = profile
         self.profile_name = profile_name
         self.max_fps = max_fps
@@ -77,7 +80,7 @@ class LiveSession:
             rig = self._devices.enter_context(open_sim_rig(self.profile))
             rig.stage.connect()
             return rig.stage, rig.camera
-        if self.profile.camera.kind == "sim":
+        if camera_backend(self.profile.camera.kind).renders_at_stage:
             from zcam.rig.devices.simulated import camera_at_reading
 
             camera, _truth = camera_at_reading(self.profile, self._known_reading)

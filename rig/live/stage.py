@@ -39,6 +39,7 @@ from typing import Any
 
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile
+from zcam.config.stage import SerialStageBlock
 from zcam.rig.devices.factory import stage_driver
 from zcam.rig.devices.ownership import holder, is_owned_port
 from zcam.rig.devices.service import OwnedStage, ServiceStage, request_stop
@@ -69,6 +70,11 @@ class StageLink:
         on_change: Callable[[], None],
         emulated: Any = None,
     ) -> None:
+        if not isinstance(profile.stage, SerialStageBlock):
+            raise InputError(
+                f"stage.kind: zcam live drives a stage on a serial port (or its emulator), got "
+                f"the stage of {profile.stage.device_label}"
+            )
         self.profile = profile
         self.settings = profile.stage
         self.port = profile.stage.port
