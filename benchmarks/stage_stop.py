@@ -26,7 +26,7 @@ from pathlib import Path
 import serial
 
 from zcam.config.profile import load_profile
-from zcam.rig.devices.factory import grbl_emulator_settings
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.grbl import GrblEmulator
 
 SPEED_MM_S, ACCEL_MM_S2 = 1.0, 50.0
@@ -109,7 +109,9 @@ def _home(emulator: GrblEmulator) -> None:
 
 
 def _moving(emulator: GrblEmulator, profile: Path) -> subprocess.Popen[str]:
-    mover = _zcam("stage", str(profile), "move", "2.0")
+    mover = _zcam(
+        "stage", str(profile), "move", "2.0", "--home"
+    )  # no connection trusts an earlier homing
     while emulator.state() != "Run":
         time.sleep(0.005)
     time.sleep(0.3)  # at speed

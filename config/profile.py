@@ -18,29 +18,37 @@ validated profile (and the run record that keeps it) names the same files from a
 from __future__ import annotations
 
 import contextlib
-import re
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pydantic
 from pydantic import model_validator
 
+from zcam.config.arguments import as_path
 from zcam.config.base import Settings, Text
-from zcam.config.camera import CameraSettings, SimCamera
+from zcam.config.camera import CAMERA_BACKENDS, CameraBlock, SimCamera
 from zcam.config.errors import InputError
+from zcam.config.messages import validation_lines
 from zcam.config.optics import GeometrySettings, MaskSettings, MSequenceMask, SensorSettings
 from zcam.config.plan import PlanSettings
 from zcam.config.recon import ReconSettings
 from zcam.config.sim import SimSettings
 from zcam.config.stage import (
-    PLACEHOLDER,
+    STAGE_BACKENDS,
     GrblStage,
-    StageSettings,
+    StageBlock,
     check_homing_geometry,
     default_sim_home_direction,
 )
+
+if TYPE_CHECKING:
+    CameraSettings = CameraBlock
+    StageSettings = StageBlock
+else:
+    CameraSettings = CAMERA_BACKENDS.block()
+    StageSettings = STAGE_BACKENDS.block()
 
 PROFILE_DIR = Path(__file__).parent / "profiles"
 MAX_PROFILE_BYTES = 8 * 1024 * 1024
@@ -56,7 +64,21 @@ class ProfileError(InputError):
 
 
 class Profile(Settings):
-    """Every settings block of one rig."""
+    """Every settings block of one rig, validated: a frozen pydantic model.
+
+    Get one with `zcam.load_profile(name_or_path)` (a bundled profile such as ``"sim"``, or a
+    TOML file; every problem is one line of a `ProfileError`), or from a run: `Run.profile`
+    is the profile it was acquired with. `zcam config show NAME` prints one with its defaults.
+
+    Blocks: `mask` (pattern, cell pitch), `sensor` (pixel pitch, shape, bit depth), `geometry`
+    (the nominal gap at stage zero and gap per stage mm), `plan` (gap range, positions, spacing,
+    darks), `stage` (controller kind, port, soft limits, homing), `camera`, `sim` (the
+    simulated rig's scene, noise and imperfections; None on a bench) and `recon` (defaults of
+    `zcam.reconstruct`: depth range, solver, λ, iterations, binning, scene field).
+    `[stage]` and `[camera]` are validated by the model their `kind` names in the stage and
+    camera registries (config.registry). `model_dump(mode="json")` is the form a run record
+    keeps; `model_copy(update=...)` changes a block (validated again by `validate_profile`).
+    """
 
     description: Text = ""
     mask: MaskSettings = MSequenceMask()
@@ -76,7 +98,25 @@ class Profile(Settings):
     @model_validator(mode="after")
     def _sensor_stays_behind_the_mask(self) -> Profile:
         check_homing_geometry(self.stage, self.geometry, self.plan)
+        if self.sim is not None:
+            error_mm, safe_mm = self.sim.truth.gap_error_mm, self.geometry.min_safe_gap_mm
+            if not error_mm < safe_mm:
+                raise ValueError(
+                    f"sim.truth.gap_error_mm: expected less than geometry.min_safe_gap_mm "
+                    f"({safe_mm} mm), the margin the soft limits keep from the mask, got "
+                    f"{error_mm} mm: the simulated sensor could reach the mask"
+                )
         return self
+
+    @model_validator(mode="after")
+    def _camera_fits_the_sensor(self) -> Profile:
+        self.camera.check_sensor(self.sensor)
+        return self
+
+    @property
+    def frame_pixel_pitch_mm(self) -> float:
+        """The pitch (mm) of the pixels the camera delivers: the sensor's, times its binning."""
+        return self.sensor.pixel_pitch_mm * self.camera.frame_binning()
 
 
 def bundled_profiles() -> list[str]:
@@ -137,7 +177,9 @@ def load_profile(name_or_path: str | Path) -> Profile:
 
     Relative paths in it resolve against the profile file's folder.
     """
-    path = resolve_profile_path(name_or_path)
+    path = resolve_profile_path(
+        as_path("name_or_path", name_or_path, "a bundled profile's name or a profile file")
+    )
     text = read_profile_text(path)
     return parse_profile(text, source=path.name, base_dir=path.parent)
 
@@ -170,7 +212,9 @@ def validate_profile(
     try:
         return Profile.model_validate(data, context={"base_dir": base_dir})
     except pydantic.ValidationError as exc:
-        raise ProfileError([f"{source}: {line}" for line in validation_lines(exc)]) from None
+        raise ProfileError(
+            [f"{source}: {line}" for line in validation_lines(exc, Profile)]
+        ) from None
     except RecursionError:
         raise ProfileError([f"{source}: nested too deeply to be a profile"]) from None
 
@@ -197,129 +241,3 @@ def missing_files(profile: pydantic.BaseModel, prefix: str = "") -> list[str]:
         elif isinstance(value, pydantic.BaseModel):
             lines.extend(missing_files(value, f"{prefix}{name}."))
     return lines
-
-
-_MESSAGE_REWRITES = [
-    (re.compile(r"^Value error, "), ""),
-    (re.compile(r"^Assertion failed, "), ""),
-    (re.compile(r"^Input should be a valid number.*$"), "expected a number"),
-    (re.compile(r"^Input should be a valid integer.*$"), "expected an integer"),
-    (re.compile(r"^Input should be a valid boolean.*$"), "expected true or false"),
-    (re.compile(r"^Input should be a valid string$"), "expected a string (in quotes)"),
-    (re.compile(r"^Input should be a valid (tuple|list|array)$"), "expected a list [..]"),
-    (
-        re.compile(r"^Input should be a valid dictionary.*$"),
-        "expected a table of keys ([section] or {key = value})",
-    ),
-    (re.compile(r"^Input should be less than or equal to "), "expected at most "),
-    (re.compile(r"^Input should be greater than or equal to "), "expected at least "),
-    (re.compile(r"^Input should be "), "expected "),
-    (re.compile(r"^Extra inputs are not permitted$"), "unknown key (check its spelling)"),
-    (re.compile(r"^Field required$"), "missing (a value is required)"),
-    (
-        re.compile(
-            r"^(Tuple|List|Value) should have at most (\d+) items? after validation, not (\d+)$"
-        ),
-        r"expected at most \2 items",
-    ),
-    (
-        re.compile(
-            r"^Input tag '(.*)' found using 'kind' does not match any of the expected tags: (.*)$"
-        ),
-        r"kind: expected one of \2, got '\1'",
-    ),
-]
-MAX_SHOWN = 80
-"""Characters of a given value that a message quotes."""
-
-
-def _readable(message: str) -> str:
-    for pattern, replacement in _MESSAGE_REWRITES:
-        message = pattern.sub(replacement, message)
-    return message
-
-
-def _shown(value: Any) -> str:
-    """A value as the profile wrote it (true, not True), cut to `MAX_SHOWN` characters."""
-
-    def toml(item: Any) -> str:
-        if isinstance(item, bool):
-            return "true" if item else "false"
-        if isinstance(item, list | tuple):
-            return "[" + ", ".join(toml(v) for v in item[: MAX_SHOWN // 2]) + "]"
-        return repr(item)
-
-    text = toml(value)
-    return text if len(text) <= MAX_SHOWN else text[: MAX_SHOWN - 1] + "…"
-
-
-def _dotted(loc: tuple[Any, ...], model: type[pydantic.BaseModel]) -> tuple[list[str], Any]:
-    """Dotted field path, dropping the tags pydantic inserts for discriminated unions.
-
-    Also returns what the path leads to: a model class, a {tag: model} dict or None.
-    """
-    parts: list[str] = []
-    current: Any = model
-    for item in loc:
-        fields = getattr(current, "model_fields", None)
-        if isinstance(item, int):
-            parts[-1:] = [f"{parts[-1]}[{item}]"] if parts else [f"[{item}]"]
-            continue
-        if fields is not None and item in fields:
-            parts.append(str(item))
-            current = _member_type(fields[item].annotation)
-        elif isinstance(current, dict) and item in current:
-            current = current[item]
-        else:
-            parts.append(str(item))
-            current = None
-    return parts, current
-
-
-def _member_type(annotation: Any) -> Any:
-    """A model class, or a {tag: model} dict for a discriminated union, or None."""
-    if isinstance(annotation, type) and issubclass(annotation, pydantic.BaseModel):
-        return annotation
-    members = [a for a in getattr(annotation, "__args__", ()) if a is not type(None)]
-    models = [_member_type(a) for a in members]
-    models = [m for m in models if m is not None]
-    if not models:
-        return None
-    if len(models) == 1:
-        return models[0]
-    tagged: dict[str, Any] = {}
-    for m in models:
-        if isinstance(m, dict):
-            tagged.update(m)
-        elif "kind" in m.model_fields:
-            tagged[m.model_fields["kind"].default] = m
-    return tagged
-
-
-def _line(error: Any, model: type[pydantic.BaseModel]) -> str:
-    loc = tuple(error["loc"])
-    given = error.get("input")
-    if error["type"] == "missing" and loc and isinstance(loc[-1], int):
-        parts, _ = _dotted(loc[:-1], model)
-        return f"{'.'.join(parts)}: expected at least {loc[-1] + 1} items, got {_shown(given)}"
-    parts, target = _dotted(loc, model)
-    if error["type"] == "union_tag_not_found":
-        tags = ", ".join(repr(tag) for tag in target) if isinstance(target, dict) else "a kind"
-        return f"{'.'.join([*parts, 'kind'])}: missing; expected one of {tags}"
-    message = _readable(error["msg"])
-    if isinstance(given, str) and given.startswith(PLACEHOLDER):
-        message = "fill in this bench value (see the comment above it in the profile)"
-    named = re.match(r"^([a-z_][a-z0-9_.]*): (.*)$", message)
-    if named:
-        parts.append(named.group(1))
-        message = named.group(2)
-    if error["type"] != "missing" and not isinstance(given, dict) and "got " not in message:
-        message = f"{message}, got {_shown(given)}"
-    return f"{'.'.join(parts) or '(top level)'}: {message}"
-
-
-def validation_lines(
-    exc: pydantic.ValidationError, model: type[pydantic.BaseModel] = Profile
-) -> list[str]:
-    """One line per validation error: `dotted.field: expected …, got …`."""
-    return [_line(error, model) for error in exc.errors(include_url=False)]

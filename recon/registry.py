@@ -6,7 +6,11 @@ that runs it, its default λ_rel, its memory model and setup cost for the estima
 it can solve and the keyword options it takes. Everything that takes a solver's name (the
 profile's `recon.solver`, `zcam reconstruct --solver`, `zcam.reconstruct(solver=...)`, a
 sweep's settings, the estimate) looks it up here with `solver_spec`, which refuses an unknown
-name in one line listing the registered ones; nothing else dispatches on a name.
+name in one line listing the registered ones (`solver_choices`), named as its reader knows it
+(`solver` to a Python caller, `--solver` on the command line, `RUN: recon.solver` for a
+profile's); nothing else dispatches on a name. `default_lambda_rel` gives the λ_rel of a
+reconstruction that names none (`config.recon.ReconOptions.resolved` takes it: config checks a
+name's shape alone, since it does not import recon).
 
 A new solver is a module that defines its `SolverSpec` and calls `register_solver(spec)` (a
 test may register one of its own; `unregister_solver` takes it out again). The built-in ones are
@@ -21,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from zcam.config.errors import InputError
+from zcam.config.names import option
 from zcam.config.recon import AUTO, ReconSettings
 from zcam.recon import admm, solvers, sparsa
 from zcam.recon.operator import LinearOperator
@@ -49,12 +54,25 @@ def solver_names() -> tuple[str, ...]:
     return tuple(_SOLVERS)
 
 
-def solver_spec(name: str) -> SolverSpec:
-    """The spec registered as `name`; an unknown name is refused listing the registered ones."""
+def solver_choices() -> str:
+    """`one of 'tikhonov', 'fista', …`: the registered names, as a message lists them."""
+    return f"one of {', '.join(map(repr, _SOLVERS))}"
+
+
+def solver_spec(name: str, field: str | None = None) -> SolverSpec:
+    """The spec registered as `name`; an unknown name is refused in one line listing the
+    registered ones, naming `field` (default: the `solver` option, `--solver` on the command
+    line)."""
     spec = _SOLVERS.get(name) if isinstance(name, str) else None
     if spec is None:
-        raise InputError(f"solver: expected one of {', '.join(_SOLVERS)}, got {name!r}")
+        where = field if field is not None else option("solver")
+        raise InputError(f"{where}: expected {solver_choices()}, got {name!r}")
     return spec
+
+
+def default_lambda_rel(name: str) -> float:
+    """The λ_rel the solver `name` takes when none is given (its entry's)."""
+    return solver_spec(name).default_lambda_rel
 
 
 def solve(

@@ -4,19 +4,23 @@
 
 For each event the engine moves the stage to the event's approach position, then to its target
 with the settle time (`Stage.move_to` returns after completion and read-back), drops the camera's
-stale frames, captures, and hands the frame to a `FrameWriter`, whose thread stores the chunk
-and then the journal line while the engine already moves to the next event. It never recomputes
+stale frames (a live camera's: a recorded source has none, rig.devices.camera), captures, and
+emits the frame to its sinks (below; the run writer's journal first) while it already moves
+to the next event. It never recomputes
 geometry: positions come from the events. `RunStatus.n_done` counts frames acquired while the run
 goes on and frames committed (journalled) once it has ended. Each journal line holds the commanded
 position, the read-back, and the stage reading calibration and reconstruction use (`stage_mm`,
 DESIGN.md §4): the commanded position quantized to whole steps when the read-back agrees with it
-within the read-back's resolution (`StageSteps`), else the read-back.
+within the read-back's resolution (`StageSteps`), else the read-back. A camera that reports its
+device's values (`Reporting`) adds them: its description to the session's record
+(`camera_device`), each frame's values (a timestamp, a temperature, MMCore's tags) to its journal
+line (`camera_frames`); a camera without any adds nothing, so such runs are as before.
 
 Every frame is checked before it is handed over (`RunWriter.check_frame`: shape, dtype, values
 that fit the stored dtype, no NaN). A stage timeout or rejected command, a camera timeout, a stale
-frame (the camera's frame counter did not advance, or the frame equals the previous one taken
-elsewhere) or an invalid frame fails the attempt; the event is tried again up to `retries` times
-and every failed attempt is journalled with the frame. A stage alarm or disconnect, an exhausted
+frame of a live camera (its frame counter did not advance, or the frame equals the previous one
+taken elsewhere) or an invalid frame fails the attempt; the event is tried again up to `retries`
+times and every failed attempt is journalled with the frame. A stage alarm or disconnect, an exhausted
 retry count, a storage error, Ctrl-C or a stop sent from another command (`StageStopped`:
 the stage is already stopped) ends the run: every finished frame is kept and the run is
 marked interrupted, so it can be resumed. A storage error in the writer's thread ends the run at
@@ -30,8 +34,31 @@ Cancel and pause are requests honoured at event boundaries. SIGINT (when the eng
 main thread) interrupts the current device call at once, except while a frame is being handed to
 the writer. Teardown is a list of guarded steps that always runs (stop the stage unless the run
 completed, wait for the frame writer to commit every frame handed over, restore the SIGINT
-handler, close the progress bar, write the run record); each step is logged, and a failing step never hides the
-error that ended the run. Observers read `Engine.status`, a frozen snapshot, or pass callbacks.
+handler, close the progress bar, write the run record, then tell the sinks the outcome); each
+step is logged, and a failing step never hides the error that ended the run. Observers read
+`Engine.status`, a frozen snapshot, or pass callbacks.
+
+Sinks. The engine sequences the events; what is done with each frame is its sinks' business. The
+run writer is the first sink: a `FrameWriter` thread stores the frame's chunk and then its
+journal line (both fsync'd: the frame is durable), and only then tells the other sinks
+(`FrameSink`s given as `Engine(sinks=…)` or `zcam.acquire(sinks=…)`: a live view, a writer of
+another format, a user's check), in the order given. So no sink sees a frame that a crash could
+lose, and the engine's next move still overlaps the writes. A sink gets every frame of the
+session in plan order, `frame(event, frame, metadata)`: the event (kind, index, gap_mm,
+target), the frame as stored and its journal line (commanded, read-back and stage positions,
+exposure, timestamps, checksum), both read-only; then `finished(status)` once, with the
+engine's final status.
+
+Threads: `frame` is called on the frame writer's thread, for one frame and one sink at a time;
+`finished` on the thread that ran `Engine.run`, after the writer's thread has stopped. So a sink
+needs a lock only for what it shares with a thread of its own (a web server's). It must return
+quickly: while it works, later frames wait for their journal lines, and once the writer's few
+pending frames are full the engine waits too; slow work belongs on a thread of the sink's own.
+A sink that raises stops the run cleanly: no sink hears of a later frame, the frames already
+handed over are still journalled, and the engine ends the run at its next event boundary
+(`FinishReason.SINK_ERROR`, a `SinkError` naming the sink and caused by its exception), the stage
+stopped, the frames kept, the run resumable. A `finished` that raises is logged; the outcome,
+already on disk, stands.
 """
 
 from __future__ import annotations
@@ -43,26 +70,29 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from types import MappingProxyType
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from tqdm import tqdm
 
 from zcam.config.errors import InputError
-from zcam.config.stage import GrblStage, StageSettings
-from zcam.rig.devices.camera import Camera, Shutter
+from zcam.config.stage import StageBlock
+from zcam.rig.devices.camera import Camera, Reporting, Shutter
 from zcam.rig.devices.stage import Stage
 from zcam.rig.errors import (
     CameraError,
     CameraTimeout,
     InvalidFrame,
     RigError,
+    SinkError,
     StageError,
     StageRejected,
     StageStopped,
     StageTimeout,
+    StaleFrame,
     StorageError,
 )
 from zcam.rig.plan import Event
@@ -89,11 +119,8 @@ class FinishReason(enum.Enum):
     STAGE_ERROR = "stage error"
     CAMERA_ERROR = "camera error"
     STORAGE_ERROR = "storage error"
+    SINK_ERROR = "sink error"
     ERROR = "error"
-
-
-class StaleFrame(CameraError):
-    """The camera delivered a frame it had delivered before."""
 
 
 RETRYABLE = (StageTimeout, StageRejected, CameraTimeout, StaleFrame, InvalidFrame)
@@ -126,8 +153,23 @@ class Attempt:
 
 StatusCallback = Callable[[RunStatus], None]
 
-GRBL_READBACK_MM = 0.001
-"""GRBL reports MPos in mm to 3 decimals."""
+
+@runtime_checkable
+class FrameSink(Protocol):
+    """Receives every frame of an acquisition session once it is durable, then the session's
+    end (the module docstring's "Sinks": order, metadata, threads, errors)."""
+
+    def frame(self, event: Event, frame: np.ndarray, metadata: Mapping[str, Any]) -> None:
+        """One frame, in plan order: its event, the frame as stored and its journal line
+        (both read-only), on the frame writer's thread."""
+
+    def finished(self, status: RunStatus) -> None:
+        """The session has ended with `status` (the engine's final one); no frame follows."""
+
+
+def sink_name(sink: FrameSink) -> str:
+    """How messages name a sink: its class."""
+    return f"sink {type(sink).__qualname__}"
 
 
 @dataclass(frozen=True)
@@ -139,11 +181,10 @@ class StageSteps:
     readback_resolution_mm: float = 0.0
 
     @classmethod
-    def from_settings(cls, settings: StageSettings) -> StageSteps:
-        """From the profile: GRBL's `steps_per_mm` (3-decimal MPos), Zaber's microsteps."""
-        if isinstance(settings, GrblStage):
-            return cls(settings.steps_per_mm, GRBL_READBACK_MM)
-        return cls(settings.microsteps_per_mm, 1.0 / settings.microsteps_per_mm)
+    def from_settings(cls, settings: StageBlock) -> StageSteps:
+        """From the profile: the step grid its stage backend declares (`StageBlock.step_grid`)."""
+        grid = settings.step_grid
+        return cls(grid.steps_per_mm, grid.readback_resolution_mm)
 
     def stage_mm(self, commanded_mm: float, readback_mm: float) -> tuple[float, str]:
         """The stage reading of a frame and where it came from ("commanded" or "readback"):
@@ -177,6 +218,7 @@ class Engine:
         retries: int = 2,
         discard_frames: int = 0,
         callbacks: Sequence[StatusCallback] = (),
+        sinks: Sequence[FrameSink] = (),
         progress: bool = False,
         session: str = "start",
         steps: StageSteps = StageSteps(),
@@ -190,6 +232,7 @@ class Engine:
         self.retries = retries
         self.discard_frames = discard_frames
         self.callbacks = list(callbacks)
+        self.sinks = tuple(sinks)
         self.progress = progress
         self.session = session
         self.steps = steps
@@ -203,6 +246,7 @@ class Engine:
         self._previous_handler: Any = None
         self._bar: tqdm | None = None
         self._frames: FrameWriter | None = None
+        self._sink_error: SinkError | None = None
         self._previous: tuple[Event, np.ndarray] | None = None
         self._t0 = 0.0
         self._n_done_session = 0
@@ -252,8 +296,11 @@ class Engine:
                 self._acquire(event)
             if self._frames is not None:
                 self._frames.flush()
+            self._check_sinks()
         except (KeyboardInterrupt, StageStopped) as exc:
             reason, error = FinishReason.INTERRUPTED, exc
+        except SinkError as exc:
+            reason, error = FinishReason.SINK_ERROR, exc
         except StorageError as exc:
             reason, error = FinishReason.STORAGE_ERROR, exc
         except CameraError as exc:
@@ -265,10 +312,11 @@ class Engine:
         return self._teardown(reason, error)
 
     def _prepare(self, n_todo: int) -> None:
-        self.writer.begin_session(
-            self.session, {"stage": self.stage.firmware, "camera": self.camera.name}
-        )
-        self._frames = FrameWriter(self.writer)
+        firmware: dict[str, Any] = {"stage": self.stage.firmware, "camera": self.camera.name}
+        if isinstance(self.camera, Reporting) and self.camera.description:
+            firmware["camera_device"] = self.camera.description
+        self.writer.begin_session(self.session, firmware)
+        self._frames = FrameWriter(self.writer, committed=self._emit if self.sinks else None)
         if self.progress:
             self._bar = tqdm(
                 total=len(self.events),
@@ -287,10 +335,38 @@ class Engine:
             return
         raise KeyboardInterrupt
 
+    def _emit(self, event: Event, frame: np.ndarray, entry: dict[str, Any]) -> None:
+        """Tell every sink of a frame the writer has committed (on the writer's thread), until
+        one raises: its error ends the run at the next boundary (`_check_sinks`)."""
+        if self._sink_error is not None:
+            return
+        view = frame.view()
+        view.flags.writeable = False
+        metadata = MappingProxyType(entry)
+        for sink in self.sinks:
+            try:
+                sink.frame(event, view, metadata)
+            except Exception as exc:
+                error = SinkError(
+                    sink_name(sink),
+                    f"{event.kind} {event.index}",
+                    detail=f"{exc.__class__.__name__}: {exc}",
+                )
+                error.__cause__ = exc
+                self._sink_error = error
+                log.error("%s", error)
+                return
+
+    def _check_sinks(self) -> None:
+        if self._sink_error is not None:
+            raise self._sink_error
+
     def _boundary(self) -> bool:
-        """Raise a writer error; honour pause and cancel requests; False when the run should stop."""
+        """Raise a writer's or a sink's error; honour pause and cancel requests; False when the
+        run should stop."""
         if self._frames is not None:
             self._frames.check()
+        self._check_sinks()
         if not self._resume.is_set():
             self._update(state=RunState.PAUSED)
             log.info("paused")
@@ -345,7 +421,7 @@ class Engine:
         self._check_fresh(event, frame, counter)
         frame = self.writer.check_frame(event.kind, frame, self.camera.name)
         stage_mm, stage_from = self.steps.stage_mm(event.target_mm, readback_mm)
-        return frame, {
+        info = {
             "commanded_mm": event.target_mm,
             "approach_mm": event.approach_mm,
             "readback_mm": readback_mm,
@@ -357,6 +433,9 @@ class Engine:
             "move_started": started,
             "captured": captured,
         }
+        if isinstance(self.camera, Reporting) and (frames := self.camera.frame_metadata):
+            info["camera_frames"] = frames
+        return frame, info
 
     def _capture(self, event: Event) -> tuple[float, np.ndarray, int]:
         """(time of the capture, the frame, the frame counter before it) after exposure,
@@ -365,12 +444,15 @@ class Engine:
             self.camera.set_exposure(event.exposure_s)
         if isinstance(self.camera, Shutter):
             self.camera.set_shutter(event.kind == "dark")
-        self.camera.discard(self.discard_frames)
+        if self.camera.live:
+            self.camera.discard(self.discard_frames)
         counter = self.camera.frame_counter
         captured = time.time()
         return captured, self.camera.capture(event.n_average, raw=event.n_average == 1), counter
 
     def _check_fresh(self, event: Event, frame: np.ndarray, counter_before: int) -> None:
+        if not self.camera.live:
+            return
         advanced = self.camera.frame_counter - counter_before
         if advanced < event.n_average:
             raise StaleFrame(
@@ -443,7 +525,18 @@ class Engine:
             FinishReason.CANCELLED: RunState.CANCELLED,
         }.get(reason, RunState.FAILED)
         n_done = sum(1 for event in self.events if self.writer.is_done(event))
-        return self._update(state=final, message=message, n_done=n_done)
+        outcome = self._update(state=final, message=message, n_done=n_done)
+        for sink in self.sinks:
+            try:
+                sink.finished(outcome)
+            except Exception as exc:
+                log.error(
+                    "teardown: %s: finished failed: %s: %s",
+                    sink_name(sink),
+                    type(exc).__name__,
+                    exc,
+                )
+        return outcome
 
     def _close_frames(self) -> None:
         """Wait for every frame handed over; an error other than the one that ended the run

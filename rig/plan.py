@@ -25,8 +25,11 @@ one line each, naming the key to change:
   positions or more (a read-back could then sit nearer the neighbouring position);
 - `check_duration` refuses a move longer than `MAX_SECONDS` on the stage's motion profile (no
   timeout could cover it); `estimate_duration_s` sums the motion-profile times of every move,
-  the settle times and the exposures;
-- `check_devices` refuses the simulated camera with a real stage.
+  the settle times and the exposures. The motion profile (`stage_motion`) is the slower of the
+  profile's speed and acceleration and the controller's where the profile states them
+  (`[stage.controller_settings]` `$11x`, `$12x` for GRBL);
+- `check_devices` refuses the simulated camera with a real stage, and a camera asked for another
+  frame shape than `sensor.shape` (the camera's frames are checked again when it opens).
 
 None needs a device, so `zcam plan` runs them dry, and `zcam config check` runs the same
 `checked_plan`: no profile passes one and fails the other.
@@ -47,6 +50,7 @@ from zcam.config.errors import InputError
 from zcam.config.optics import GeometrySettings
 from zcam.config.plan import PlanSettings
 from zcam.config.profile import Profile
+from zcam.config.stage import StageBlock
 from zcam.recon.grids import inverse_gaps_mm
 from zcam.rig.devices.stage import check_sim_camera
 from zcam.rig.devices.timing import move_duration_s
@@ -210,8 +214,16 @@ def check_duration(events: Sequence[Event], move_time_s: MoveTime) -> None:
 
 
 def check_devices(profile: Profile) -> None:
-    """Refuse the simulated camera with a real stage (it renders at an emulator's position)."""
-    check_sim_camera(profile.camera.kind, profile.stage.port)
+    """Refuse the simulated camera with a real stage (it renders at an emulator's position),
+    and a camera asked for frames of another shape than `sensor.shape`."""
+    check_sim_camera(profile.camera.kind, profile.stage)
+    requested = getattr(profile.camera, "frame_shape", None)
+    if requested is not None and tuple(requested) != tuple(profile.sensor.shape):
+        rows, columns = profile.sensor.shape
+        raise InputError(
+            f"camera.frame_shape: expected sensor.shape [{rows}, {columns}] (the frames stored "
+            f"are the frames the camera delivers), got [{requested[0]}, {requested[1]}]"
+        )
 
 
 def moves_mm(events: Sequence[Event], start_mm: float | None = None) -> list[float]:
@@ -244,10 +256,47 @@ def estimate_duration_s(
     return motion_s + settle_s + exposure_s
 
 
+@dataclass(frozen=True)
+class StageMotion:
+    """The top speed (mm/s) and acceleration (mm/s²) estimates and timeouts assume, and the
+    profile keys they come from."""
+
+    max_speed_mm_s: float
+    accel_mm_s2: float
+    speed_from: str
+    accel_from: str
+
+    def describe(self) -> str:
+        return (
+            f"{self.max_speed_mm_s:g} mm/s ({self.speed_from}), {self.accel_mm_s2:g} mm/s² "
+            f"({self.accel_from})"
+        )
+
+
+def stage_motion(stage: StageBlock) -> StageMotion:
+    """The slower of the profile's `max_speed_mm_s` and `accel_mm_s2` and what the profile
+    states of the controller's own (`StageBlock.stated_motion`: a GRBL axis's `$11x` and
+    `$12x` in `[stage.controller_settings]`, which GRBL holds to whatever the profile says, and
+    the driver refuses a controller whose settings differ from the stated ones).
+    Nothing here opens the port: a controller's value the profile does not state is not known
+    to `zcam plan`, whose estimate then assumes the profile's (the driver's timeouts use the
+    controller's, read on connect)."""
+    speed = (stage.max_speed_mm_s, "stage.max_speed_mm_s")
+    accel = (stage.accel_mm_s2, "stage.accel_mm_s2")
+    stated_speed, stated_accel = stage.stated_motion()
+    if stated_speed is not None and stated_speed[0] < speed[0]:
+        speed = stated_speed
+    if stated_accel is not None and stated_accel[0] < accel[0]:
+        accel = stated_accel
+    return StageMotion(speed[0], accel[0], speed[1], accel[1])
+
+
 def stage_move_time(profile: Profile) -> MoveTime:
-    """The profile stage's trapezoidal motion profile (`rig.timing`)."""
-    stage = profile.stage
-    return lambda distance_mm: move_duration_s(distance_mm, stage.max_speed_mm_s, stage.accel_mm_s2)
+    """The profile stage's trapezoidal motion profile (`rig.timing`) at `stage_motion`."""
+    motion = stage_motion(profile.stage)
+    return lambda distance_mm: move_duration_s(
+        distance_mm, motion.max_speed_mm_s, motion.accel_mm_s2
+    )
 
 
 def profile_duration_s(profile: Profile, events: Sequence[Event]) -> float:
@@ -297,9 +346,62 @@ def checked_plan(profile: Profile) -> CheckedPlan:
 
 def plan_summary(profile: Profile, plan: CheckedPlan) -> dict[str, Any]:
     """A checked plan as data: its limits, duration estimate and events (`zcam plan --json`)."""
+    motion = stage_motion(profile.stage)
     return {
         "soft_limits_mm": list(plan.soft_limits_mm),
         "limits": "ok",
         "estimate_s": profile_duration_s(profile, plan.events),
+        "motion": {
+            "max_speed_mm_s": motion.max_speed_mm_s,
+            "accel_mm_s2": motion.accel_mm_s2,
+            "speed_from": motion.speed_from,
+            "accel_from": motion.accel_from,
+        },
         "events": [event.to_json() for event in plan.events],
     }
+
+
+UM_PER_MM = 1000.0
+MS_PER_S = 1000.0
+
+
+def useq_sequence(profile: Profile, plan: CheckedPlan) -> Any:
+    """The plan's frames as a useq-schema `MDASequence` (the `micromanager` extra), for a
+    pymmcore-plus user to run or inspect with their own tools.
+
+    The z plan holds the stage reading of every frame in the order the engine visits them, in
+    µm (Micro-Manager's stage unit); a setup event sets the exposure (ms). Dark frames, the
+    backlash approach and averaging have no place in an MDASequence: `metadata["zcam"]` states
+    them, with each frame's gap (uniform in 1/gap, as the plan is) and stage reading in mm.
+    """
+    try:
+        import useq
+    except ModuleNotFoundError:
+        raise InputError(
+            "--useq: needs useq-schema, which is not installed here: "
+            "pip install 'zcam[micromanager]'"
+        ) from None
+    frames = plan.frames
+    exposure_ms = profile.plan.exposure_s * MS_PER_S
+    return useq.MDASequence(
+        z_plan=useq.ZAbsolutePositions(absolute=[e.target_mm * UM_PER_MM for e in frames]),
+        setup=useq.MDAEvent(exposure=exposure_ms),
+        metadata={
+            "zcam": {
+                "description": profile.description,
+                "spacing": profile.plan.spacing,
+                "stage_mm": [e.target_mm for e in frames],
+                "gap_mm": [e.gap_mm for e in frames],
+                "approach_mm": [e.approach_mm for e in frames],
+                "exposure_s": profile.plan.exposure_s,
+                "n_average": profile.plan.n_average,
+                "n_dark": len(plan.darks),
+                "settle_s": profile.plan.settle_s,
+                "pixel_pitch_mm": profile.frame_pixel_pitch_mm,
+                "note": (
+                    "z positions are stage readings in µm; zcam also approaches each from "
+                    "approach_mm (backlash) and takes the dark frames with the light blocked"
+                ),
+            }
+        },
+    )

@@ -45,7 +45,7 @@ def test_issue_example_line_for_reversed_soft_limits():
         ('[stage]\nkind = "grbl"\nprot = "/dev/x"\n', "rig.toml: stage.prot: unknown key"),
         (
             '[stage]\nkind = "grbll"\n',
-            "rig.toml: stage.kind: expected one of 'grbl', 'zaber', got 'grbll'",
+            "rig.toml: stage.kind: expected one of 'grbl', 'micromanager', 'zaber', got 'grbll'",
         ),
         (
             "[plan]\ngap_near_mm = 10\ngap_far_mm = 5\n",
@@ -53,7 +53,7 @@ def test_issue_example_line_for_reversed_soft_limits():
         ),
         (
             "[sensor]\npixel_pitch_mm = -1\n",
-            "rig.toml: sensor.pixel_pitch_mm: expected greater than 0, got -1",
+            "rig.toml: sensor.pixel_pitch_mm: expected at least 0.0001, got -1",
         ),
         ('[mask]\nkind = "mura"\nsize = 8\n', "rig.toml: mask.size: expected a prime"),
         (
@@ -123,7 +123,8 @@ def _settings_classes() -> list[type[Settings]]:
     found, todo = [], [Settings]
     while todo:
         for sub in todo.pop().__subclasses__():
-            if sub.__module__.startswith("zcam.config.") and not sub.__name__.startswith("_"):
+            public = sub.__module__.startswith("zcam.config.") and not sub.__name__.startswith("_")
+            if public and sub not in found:
                 found.append(sub)
             todo.append(sub)
     return sorted(found, key=lambda cls: cls.__name__)
@@ -134,12 +135,36 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     "FileScene": {"path": "/scenes/scene.toml"},
     "SceneFile": {"objects": [{"kind": "points"}]},
     "OpenCVCamera": {"gain": 1.0, "frame_shape": [10, 20]},
+    "BaslerCamera": {
+        "serial_number": "40012345",
+        "user_name": "rig",
+        "pixel_format": "Mono12",
+        "gain_db": 1.0,
+        "black_level": 2.0,
+        "roi_px": [0, 0, 64, 48],
+        "emulator_images": "/frames",
+    },
+    "MicroManagerCamera": {
+        "config_file": "/mm/rig.cfg",
+        "micromanager_path": "/mm",
+        "device": "Camera",
+    },
     "GrblStage": {
         "steps_per_mm": 800.0,
         "home_position_mm": 12.0,
         "controller_settings": {"$22": 1.0},
     },
     "ZaberStage": {"home_position_mm": 0.0},
+    "StageBlock": {"home_position_mm": 12.0},
+    "MicroManagerStage": {
+        "config_file": "/mm/rig.cfg",
+        "micromanager_path": "/mm",
+        "device": "Z",
+        "soft_limits_mm": [0.5, 9.0],
+        "home_direction": "negative",
+        "home_position_mm": 0.0,
+    },
+    "SerialStageBlock": {"home_position_mm": 12.0},
     "ReconSettings": {"lambda_rel": 0.01, "roi": [0, 0, 64, 48]},
     "PlanSettings": {"spacing": "explicit", "gaps_mm": [5.0, 6.0]},
     "PointsScene": {"weights": [1.0]},
@@ -153,6 +178,7 @@ EXAMPLES: dict[str, dict[str, Any]] = {
         "stall_on_move": 3,
         "reset_at": 4,
         "disconnect_after": 5,
+        "reset_before": 6,
     },
     "Profile": {"sim": {}},
 }

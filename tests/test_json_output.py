@@ -106,10 +106,11 @@ INVOCATIONS: dict[Command, Callable[[Outputs], list[str]]] = {
     ("resolution",): lambda o: ["resolution", "--profile", "sim"],
     ("stage", "status"): lambda o: ["stage", "sim", "status"],
     ("stage", "home"): lambda o: ["stage", "sim", "home"],
-    ("stage", "move"): lambda o: ["stage", "sim", "move", "6"],
+    ("stage", "move"): lambda o: ["stage", "sim", "move", "6", "--home"],
     ("stage", "stop"): lambda o: ["stage", "sim", "stop"],
     ("stage", "unlock"): lambda o: ["stage", "sim", "unlock"],
     ("stage", "resume"): lambda o: ["stage", "sim", "resume"],
+    ("selftest",): lambda o: ["selftest", "sim", "--stage"],
     ("analyze",): lambda o: [
         "analyze",
         *("--profile", str(o.small_profile()), "--mask", "stereo", "--planes", "3"),
@@ -119,6 +120,12 @@ INVOCATIONS: dict[Command, Callable[[Outputs], list[str]]] = {
         "import",
         str(o.stack_npz()),
         *("--out", o.new("imported"), "--mask", "mseq-2-5", "--mask-pitch-mm", "0.08"),
+    ],
+    ("design-mask",): lambda o: [
+        "design-mask",
+        *("--pixel-pitch-mm", "0.3", "--sensor", "12,16", "--positions", "8"),
+        *("--pitch-mm", "0.12", "--cells", "15,17", "--iterations", "10", "--moves", "2"),
+        *("--out", o.new("design")),
     ],
     ("demo",): lambda o: ["demo"],  # the module's demo itself, see test_json_is_pure
     ("inspect",): lambda o: ["inspect", str(o.demo_dir / "scene-run")],

@@ -15,9 +15,12 @@ import pytest
 import scipy.fft
 import zarr
 
+from zcam.config.errors import InputError
+from zcam.config.recon import ReconOptions
 from zcam.recon.evaluate import locate_points
 from zcam.recon.grids import Axis, SceneGrid, inverse_gaps_mm
 from zcam.recon.masks import mask_from_name
+from zcam.recon.registry import default_lambda_rel, solver_choices
 from zcam.rig.cli import main as zcam
 from zcam.rig.storage.runs import open_run
 from zcam.rig.workflows import reconstruct as workflow
@@ -145,21 +148,25 @@ def test_static_sensor_uses_one_frame_and_the_sensor_model_runs(stack, capsys):
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--iters", "0"], "--iters: expected ≥ 1"),
-        (["--lambda", "-1"], "--lambda: expected a finite value > 0"),
-        (["--lambda", "nan"], "--lambda: expected a finite value > 0"),
+        (["--iters", "0"], "--iters: expected greater than 0, got 0"),
+        (["--lambda", "-1"], "--lambda: expected a finite number > 0 or 'auto', got -1.0"),
+        (["--lambda", "nan"], "--lambda: expected a finite number > 0 or 'auto', got nan"),
         (["--planes", "99"], "planes: expected indices in 0…11"),
         (["--planes", "near"], "planes: expected all, farthest or indices"),
         (["--kernel", "psf"], "the psf kernel needs a measured calibration"),
-        (["--tol", "-1"], "--tol: expected a finite value ≥ 0"),
-        (["--bin", "0"], "--bin: expected an integer ≥ 1"),
+        (["--tol", "-1"], "--tol: expected at least 0, got -1.0"),
+        (["--bin", "0"], "--bin: expected greater than 0, got 0"),
         (["--roi", "40", "0", "48", "48"], "roi: x + width and y + height must lie within"),
         (["--roi", "0", "0", "1", "8", "--bin", "2"], "roi: expected x, y ≥ 0 and width, height"),
         (
-            ["--solver", "fista,nosuch"],
-            "--solver: expected one or more of tikhonov,fista,tv,sparsa,admm",
+            ["--solver", "fista,lsqr"],
+            f"--solver: expected {solver_choices()}, got 'lsqr'",
         ),
-        (["--lambda", "0.01,x"], "--lambda: expected numbers separated by commas"),
+        (["--solver", "FISTA"], "--solver: expected a solver's name: lower-case letters"),
+        (["--roi", "-1", "0", "8", "8"], "--roi: expected (x, y, width, height) in whole pixels"),
+        (["--depth-range-mm", "25", "10"], "--depth-range-mm: expected 0 < near < far"),
+        (["--lambda", "0.01,x"], "--lambda: expected numbers (or auto) separated by commas"),
+        (["--lambda", "auto,-1"], "--lambda: expected a finite number > 0 or 'auto', got -1.0"),
     ],
 )
 def test_bad_options_exit_2_with_one_line_and_no_output(stack, capsys, extra, message):
@@ -167,6 +174,45 @@ def test_bad_options_exit_2_with_one_line_and_no_output(stack, capsys, extra, me
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not (stack / "bad").exists()
+
+
+def test_the_command_line_parses_into_the_options_the_api_and_the_sweep_check():
+    from zcam.config.names import command_line_names
+    from zcam.config.recon import ReconSettings
+    from zcam.rig.cli import FLAGS, build_parser
+    from zcam.rig.cli.reconstruct import parse_options
+    from zcam.rig.workflows.sweep import sweep_options
+
+    argv = ["reconstruct", "r1", "r2", "--calibration", "c.json", "--iters", "7", "--bin", "2"]
+    argv += ["--roi", "1", "2", "8", "8", "--lambda", "0.01,0.1", "--solver", "tv"]
+    argv += ["--depth-range-mm", "6", "9", "--scene-margin", "0", "--model", "resampled"]
+    parsed = parse_options(build_parser().parse_args(argv))
+    common = dict(iterations=7, binning=2, roi_px=(1, 2, 8, 8), depth_range_mm=(6.0, 9.0))
+    api = [
+        ReconOptions.from_keywords(
+            solver="tv", lambda_rel=lam, model="resampled", scene_margin=0, **common
+        )
+        for lam in (0.01, 0.1)
+    ]
+    settings = [{"solver": "tv", "lambda_rel": lam, "model": "resampled"} for lam in (0.01, 0.1)]
+    sweep = sweep_options(ReconOptions.from_keywords(scene_margin=0, **common), settings)
+    assert parsed == api == sweep
+    profile = ReconSettings(solver="fista", iterations=30, bin=3, tol=0.5, depth_far_mm=12.0)
+    resolved = parsed[0].resolved(profile, default_lambda_rel)
+    assert (resolved.solver, resolved.lambda_rel, resolved.iterations) == ("tv", 0.01, 7)
+    assert (resolved.binning, resolved.depth_range_mm, resolved.tol) == (2, (6.0, 9.0), 0.5)
+    defaults = ReconOptions().resolved(profile, default_lambda_rel)
+    assert (defaults.solver, defaults.lambda_rel, defaults.binning) == ("fista", 0.003, 3)
+    assert defaults.depth_range_mm == (5.0, 12.0) and defaults.roi_px is None
+    assert ReconOptions().resolved(ReconSettings(), default_lambda_rel).solver == "sparsa"
+    auto = parse_options(build_parser().parse_args([*argv[:5], "--lambda", "auto,0.01"]))
+    assert [options.lambda_rel for options in auto] == ["auto", 0.01]
+    from_profile = ReconOptions().resolved(ReconSettings(lambda_rel="auto"), default_lambda_rel)
+    assert from_profile.lambda_rel == "auto"  # kept, not replaced by the solver's default
+    with pytest.raises(InputError, match=r"^binning: expected greater than 0, got 0$"):
+        ReconOptions.from_keywords(binning=0)
+    with command_line_names(FLAGS), pytest.raises(InputError, match=r"^--bin: expected greater"):
+        ReconOptions.from_keywords(binning=0)
 
 
 def test_bad_depth_range_calibration_and_out_are_refused(stack, capsys):
@@ -309,9 +355,9 @@ def test_dry_run_prints_the_estimate_and_writes_nothing(stack, capsys):
     printed = json.loads(capsys.readouterr().out)
     estimate = printed["estimate"]
     # L is next_fast_len of the kernel, N_k = N_i + N_t − 1 per axis, the scene widened by the
-    # auto margin ⌈R·(1/D_min + 1/z_min)/δ⌉ a side, R = 31 cells · 0.08 mm / 2.
-    margin = int(np.ceil(31 * 0.08 / 2 * (1 / 5.0 + 1 / 10.0) / (PITCH_MM / 10.0)))
-    scene = [8, 48 + 2 * margin, 64 + 2 * margin]
+    # auto margin ⌊R·(1/D_max + 1/z_max)/δ − (N − 1)/2⌋ a side, R = 31 cells · 0.08 mm / 2.
+    reach = 31 * 0.08 / 2 * (1 / 10.0 + 1 / 25.0) / (PITCH_MM / 10.0)
+    scene = [8, *(n + 2 * int(np.floor(reach - (n - 1) / 2)) for n in (48, 64))]
     assert estimate["scene_shape"] == scene
     assert estimate["fft_shape"] == [
         scipy.fft.next_fast_len(n + s - 1, real=True)
@@ -323,12 +369,20 @@ def test_dry_run_prints_the_estimate_and_writes_nothing(stack, capsys):
     line = capsys.readouterr().out.strip()
     assert "needs" in line and "scene 8×24×32" in line
     assert not any(p.name.startswith("dry") for p in stack.iterdir())
+    # The full field: ⌈R·(1/D_min + 1/z_min)/δ⌉ a side.
+    assert zcam([*argv, "--dry-run", *depths, "--scene-margin", "full", "--json"]) == 0
+    margin = int(np.ceil(31 * 0.08 / 2 * (1 / 5.0 + 1 / 10.0) / (PITCH_MM / 10.0)))
+    full = json.loads(capsys.readouterr().out)["estimate"]
+    assert full["scene_shape"] == [8, 48 + 2 * margin, 64 + 2 * margin]
+    assert full["time_s"] > estimate["time_s"] and full["peak_bytes"] > estimate["peak_bytes"]
 
 
 def test_an_estimate_beyond_the_free_memory_is_refused_with_a_binning_that_fits(
     stack, capsys, monkeypatch
 ):
-    setup = workflow.prepare(stack / "run", stack / "cal.json", depth_range_mm=(10.0, 25.0))
+    setup = workflow.prepare(
+        stack / "run", stack / "cal.json", ReconOptions(depth_range_mm=(10.0, 25.0))
+    )
     free = setup.estimate.peak_bytes - 1
     monkeypatch.setattr(workflow, "available_memory_bytes", lambda: free)
     assert reconstruct(stack, "too-big") == 2
@@ -339,7 +393,8 @@ def test_an_estimate_beyond_the_free_memory_is_refused_with_a_binning_that_fits(
 
 @pytest.mark.slow
 def test_a_point_whose_shadow_reaches_the_sensor_only_at_near_gaps(tmp_path):
-    """Issue 16: found with the default scene margin, lost without it."""
+    """Issue 16: found with the full field, lost without a margin; issue 24: the default
+    field leaves it out (its shadow misses the measurement's centre at the far gaps)."""
     point = np.array([[0.42 * 12.0, 0.0, 12.0]])  # x̃ = 0.42, ỹ = 0, z = 12 mm
     gaps = inverse_gaps_mm(5.0, 10.0, 12)
     renderer = Renderer(mask_from_name("mseq-2-5", 0.08), SensorGeometry((48, 64), PITCH_MM))
@@ -359,7 +414,8 @@ def test_a_point_whose_shadow_reaches_the_sensor_only_at_near_gaps(tmp_path):
     argv = ["-q", "calibrate", str(tmp_path / "run"), "--ideal", "--out", str(tmp_path / "c.json")]
     assert zcam(argv) == 0
     found = {}
-    for name, extra in (("default", []), ("no-margin", ["--scene-margin", "0"])):
+    fields = (("full", ["--scene-margin", "full"]), ("no-margin", ["--scene-margin", "0"]))
+    for name, extra in fields:
         argv = [
             "-q",
             "reconstruct",
@@ -379,8 +435,12 @@ def test_a_point_whose_shadow_reaches_the_sensor_only_at_near_gaps(tmp_path):
         volume, grid = read_model(tmp_path / name)
         found[name] = locate_points(volume, grid, point)[0]
     # Seen only through the edge of its shadow on a few frames: within 2 voxels laterally.
-    assert found["default"].within(lateral_voxels=2, axial_voxels=1), found["default"]
+    assert found["full"].within(lateral_voxels=2, axial_voxels=1), found["full"]
     assert not found["no-margin"].found
+    default = workflow.prepare(
+        tmp_path / "run", tmp_path / "c.json", ReconOptions(depth_range_mm=(10.0, 25.0))
+    )
+    assert default.plan.scene.x_tilde_x.stop < 0.42
 
 
 def test_the_profile_recon_block_supplies_bin_roi_tol_and_margin(stack):
@@ -391,15 +451,17 @@ def test_the_profile_recon_block_supplies_bin_roi_tol_and_margin(stack):
         update={"bin": 2, "roi": (0, 8, 64, 32), "tol": 1e-4, "scene_margin": 3}
     )
     run = dataclasses.replace(run, profile=run.profile.model_copy(update={"recon": recon}))
-    setup = workflow.prepare(run, stack / "cal.json", depth_range_mm=(10.0, 25.0))
+    setup = workflow.prepare(run, stack / "cal.json", ReconOptions(depth_range_mm=(10.0, 25.0)))
     assert setup.window.binning == 2 and setup.window.roi_px == (0, 8, 64, 32)
-    assert setup.plan.frame_shape == (16, 32) and setup.tol == 1e-4
+    assert setup.plan.frame_shape == (16, 32) and setup.options.tol == 1e-4
     assert setup.geometry.pixel_pitch_mm == pytest.approx(2 * PITCH_MM)
     assert setup.plan.scene.shape[1:] == (
         setup.plan.measurement.shape[1] + 6,
         setup.plan.measurement.shape[2] + 6,
     )
-    explicit = workflow.prepare(run, stack / "cal.json", binning=1, roi_px=None, scene_margin=0)
+    explicit = workflow.prepare(
+        run, stack / "cal.json", ReconOptions.from_keywords(binning=1, roi_px=None, scene_margin=0)
+    )
     assert (
         explicit.window.binning == 1
         and explicit.plan.scene.shape[1:] == (explicit.plan.measurement.shape[1:])
@@ -475,7 +537,7 @@ def test_a_sweep_out_is_checked_before_any_work_and_resume_is_respected(
     def no_work(*args, **kwargs):
         raise AssertionError("the sweep started before --out was checked")
 
-    monkeypatch.setattr("zcam.rig.workflows.sweep.reconstruct_many", no_work)
+    monkeypatch.setattr("zcam.rig.workflows.sweep.run_sweep", no_work)
     argv = ["-q", "reconstruct", str(stack / "run"), "--calibration", str(stack / "cal.json")]
     argv += ["--lambda-rel", "0.001,0.01"]
     (tmp_path / "a-file").write_text("x")
@@ -493,7 +555,7 @@ def test_a_sweep_out_is_checked_before_any_work_and_resume_is_respected(
     # The sweep itself resumes in test_sweep.py; here only that the CLI lets --resume through.
     finished = []
     monkeypatch.setattr(
-        "zcam.rig.workflows.sweep.reconstruct_many",
+        "zcam.rig.workflows.sweep.run_sweep",
         lambda *args, **kwargs: finished.append(kwargs["resume"]) or _no_outcome(),
     )
     assert zcam([*argv, "--out", str(tmp_path / "sweep"), "--resume", "--json"]) == 0
@@ -504,3 +566,72 @@ def _no_outcome():
     from zcam.rig.workflows.sweep import SweepOutcome
 
     return SweepOutcome([], {"tasks": []})
+
+
+def test_a_calibration_fitted_on_another_mask_is_refused_naming_both(stack, capsys):
+    argv = ["-q", "import", str(stack / "stack.npz"), "--out", str(stack / "other-mask")]
+    assert zcam([*argv, "--mask", "mseq-2-6", "--mask-pitch-mm", "0.08"]) == 0
+    argv = [
+        "-q",
+        "reconstruct",
+        str(stack / "other-mask"),
+        "--calibration",
+        str(stack / "cal.json"),
+    ]
+    assert zcam([*argv, "--out", str(stack / "mismatch")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "mask mseq-2-6 (0.08 mm cells)" in err[0] and "fitted on, mseq-2-5 (0.08 mm" in err[0]
+    assert str(stack / "cal.json") in err[0]
+    assert not (stack / "mismatch").exists()
+
+
+def test_gaps_beyond_the_calibrated_range_warn_and_the_summary_records_it(stack, capsys):
+    from zcam.calib.record import Calibration, ideal_calibration
+
+    run = open_run(stack / "run")
+    full = Calibration.read(stack / "cal.json")
+    middle = slice(3, 9)
+    part = ideal_calibration(
+        run.stage_mm[middle], run.gaps_mm[middle], PITCH_MM, (48, 64), inputs=full.inputs
+    )
+    part.write(stack / "middle.json")
+    fitted = f"{run.gaps_mm[3]:.3f}–{run.gaps_mm[8]:.3f} mm"
+    for calibration, out in (("middle.json", "beyond"), ("cal.json", "within")):
+        argv = ["reconstruct", str(stack / "run"), "--calibration", str(stack / calibration)]
+        argv += ["--out", str(stack / out), "--iters", "1", "--scene-margin", "0"]
+        assert zcam([*argv, "--depth-range-mm", "10", "25"]) == 0
+        err = capsys.readouterr().err
+        summary = json.loads((stack / out / "summary.json").read_text())
+        files = ", ".join(sorted(p.name for p in (stack / out).iterdir()))
+        assert f"zcam: wrote {stack / out}: {files}" in err.splitlines()
+        assert "slices.png" in files
+        if out == "within":
+            assert summary["warnings"] == [] and "warning" not in err
+            continue
+        (warning,) = summary["warnings"]
+        assert f"reach beyond the {fitted} the calibration" in warning
+        assert f"gaps {run.gaps_mm[0]:.3f}–{run.gaps_mm[-1]:.3f} mm" in warning
+        assert f"zcam: warning: {warning}" in err.splitlines()
+
+
+def test_the_fitted_mask_is_checked_by_fingerprint_or_by_the_name_an_older_file_gives(stack):
+    import dataclasses
+
+    from zcam.calib.record import Calibration, check_fitted_mask, mask_inputs
+
+    base = Calibration.read(stack / "cal.json")
+    mseq8, mseq7 = mask_from_name("mseq-2-8", 0.03), mask_from_name("mseq-2-7", 0.03)
+    measured = dataclasses.replace(base, inputs=mask_inputs(mseq8))
+    check_fitted_mask(measured, mask_from_name("mseq-2-8", 0.03), "run", "cal.json")
+    with pytest.raises(InputError, match=r"^run: mask mseq-2-7 .*cal.json was fitted on, mseq-2-8"):
+        check_fitted_mask(measured, mseq7, "run", "cal.json")
+    with pytest.raises(InputError, match=r"mseq-2-8 \(0.04 mm cells\) is not .* \(0.03 mm cells\)"):
+        check_fitted_mask(measured, mask_from_name("mseq-2-8", 0.04), "run", "cal.json")
+    renamed = dataclasses.replace(mseq8, name="mask_cells.tif")
+    check_fitted_mask(measured, renamed, "run", "cal.json")  # the same cells, imported as a file
+    older = dataclasses.replace(base, inputs={"mask": "mseq-2-8", "mask_pitch_mm": 0.03})
+    check_fitted_mask(older, mseq8, "run", "cal.json")
+    with pytest.raises(InputError, match=r"mask mseq-2-7 .* fitted on, mseq-2-8"):
+        check_fitted_mask(older, mseq7, "run", "cal.json")
+    check_fitted_mask(dataclasses.replace(base, inputs={}), mseq7, "run", "cal.json")

@@ -27,12 +27,12 @@ import pytest
 from zcam.config import toml_text
 from zcam.config.errors import InputError
 from zcam.config.profile import load_profile, validate_profile
-from zcam.rig.devices.factory import grbl_emulator_settings
 from zcam.rig.devices.simulated import open_sim_rig, profile_truth
 from zcam.rig.engine import FinishReason, RunState
 from zcam.rig.plan import checked_plan
 from zcam.rig.storage.runs import JOURNAL_NAME, open_run, read_journal
 from zcam.rig.workflows.acquire import run_acquisition
+from zcam.sim.emulators import grbl_emulator_settings
 from zcam.sim.faults import Faults
 from zcam.sim.grbl import GrblEmulator
 
@@ -342,7 +342,7 @@ def test_disk_full_while_writing_a_frame_then_resume(tmp_path, mocker):
     calls = {"chunks": 0}
 
     def write_until_full(fd, data):
-        if "/frames.zarr/c/" in os.readlink(f"/proc/self/fd/{fd}"):
+        if "/frames.zarr/0/c/" in os.readlink(f"/proc/self/fd/{fd}"):
             calls["chunks"] += 1
             if calls["chunks"] == 4:
                 raise OSError(errno.ENOSPC, "No space left on device")

@@ -7,6 +7,7 @@ finish early) and a generous upper one.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import time
@@ -14,6 +15,7 @@ import time
 import pytest
 import serial
 
+from zcam.sim.emulators import make_emulator
 from zcam.sim.faults import Faults
 from zcam.sim.grbl import GrblEmulator, GrblEmulatorSettings
 from zcam.sim.motion import move_duration_s
@@ -98,6 +100,27 @@ def homed():
         link.close()
 
 
+def _wait_closed(emulator: GrblEmulator, timeout_s: float = 10.0) -> None:
+    """Until the emulator has seen its client close the port (an event, waited for)."""
+    deadline = time.monotonic() + timeout_s
+    while emulator.connected:
+        assert time.monotonic() < deadline, "the emulator never saw the port closed"
+        time.sleep(0.002)
+
+
+def _unplugged(emulator, created_ns: int, timeout_s: float = 10.0) -> bool:
+    """Whether the emulator closed its pty (an event, waited for): the serving thread has let
+    go of the client, and the node is gone or is a new one (another program on the machine may
+    have been given the same number since)."""
+    deadline = time.monotonic() + timeout_s
+    while emulator.connected and time.monotonic() < deadline:
+        time.sleep(0.005)
+    try:
+        return not emulator.connected and os.stat(emulator.port).st_ctime_ns != created_ns
+    except FileNotFoundError:
+        return not emulator.connected
+
+
 def _wait_state(link: Link, state: bytes, timeout_s: float = 2.0) -> re.Match:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -152,8 +175,19 @@ def test_help_parser_state_and_settings_checks(grbl):
     assert grbl.command("$0=2") == [b"error:6\r\n"]
     assert grbl.command("$999=1") == [b"error:3\r\n"]
     assert grbl.command("$20=1") == [b"error:10\r\n"]  # soft limits need homing
-    assert grbl.command("$102=8000") == [b"error:12\r\n"]  # 8000 x 1200 mm/min > 30 kHz
     assert grbl.command("$H") == [b"error:5\r\n"]
+
+
+def test_stock_firmware_takes_any_step_rate_and_the_build_option_checks_it(grbl):
+    """Stock 1.1h compiles MAX_STEP_RATE_HZ out (config.h): $110=999999 is taken."""
+    assert grbl.command("$110=999999") == [b"ok\r\n"]
+    assert grbl.command("$102=8000") == [b"ok\r\n"]
+    with _emulator(max_step_rate_hz=30_000) as emulator:
+        link = Link(emulator)
+        assert link.command("$112=1200") == [b"ok\r\n"]
+        assert link.command("$102=8000") == [b"error:12\r\n"]  # 8000 x 1200 mm/min > 30 kHz
+        assert link.command("$112=999999") == [b"error:12\r\n"]
+        link.close()
 
 
 # --- port and power ------------------------------------------------------------------------
@@ -165,7 +199,7 @@ def test_opening_the_port_resets_the_board_with_auto_reset():
         assert link.command("G0 Z-2") == [b"ok\r\n"]
         assert link.command("G4 P0") == [b"ok\r\n"]
         link.close()
-        time.sleep(0.05)  # the pty shows the port closed (EIO) only while no client holds it
+        _wait_closed(emulator)  # the pty shows the port closed (EIO) only while none holds it
         link = Link(emulator)  # auto-reset: the banner again, the position lost
         assert link.greeting == BANNER
         assert link.z() == 0.0
@@ -289,9 +323,10 @@ def test_spindle_and_coolant_changes_hold_their_ok_until_motion_ends(grbl):
 
 
 def test_hold_report_sequence_old_state_then_decelerating_then_held(homed):
-    homed.command("$112=120")
+    homed.command("$112=30")  # 0.5 mm/s: 28 s of motion, 0.56 s of wall time
     homed.command("G0 Z-15")
-    time.sleep(0.3 * move_duration_s(14.0, 2.0, 50.0) * SCALE)
+    while homed.z() > -2.0:  # under way, 13 mm to go
+        pass
     homed.port.write(b"!?")
     assert STATUS.fullmatch(homed.line()).group(1) == b"Run"  # one report from before the hold
     assert _wait_state(homed, b"Hold:0").group(1) == b"Hold:0"
@@ -335,9 +370,8 @@ def test_feed_hold_on_an_idle_machine_holds_at_once(grbl):
 
 
 def test_soft_reset_while_moving_raises_alarm_3(homed):
-    homed.command("$112=60")
+    homed.command("$112=6")  # 0.1 mm/s: 140 s of motion, 2.8 s of wall time
     homed.command("G0 Z-15")
-    time.sleep(0.02)
     homed.port.write(b"\x18")
     assert homed.port.read_until(UNLOCK) == b"ALARM:3\r\n" + BANNER + UNLOCK
     assert homed.status().group(1) == b"Alarm"
@@ -351,10 +385,9 @@ def test_reset_with_a_line_pending_answers_ok_and_alarm_3_in_either_order(order,
     with _emulator(overrides=BENCH, reset_reply_order=order) as emulator:
         link = Link(emulator)
         link.command("$H")
-        link.command("$112=60")
+        link.command("$112=6")  # 140 s of motion, 2.8 s of wall time
         link.port.write(b"G0 Z-15\nG4 P0\n")
         assert link.line() == b"ok\r\n"  # the move is queued; the dwell waits for it
-        time.sleep(0.02)
         link.port.write(b"\x18")
         assert [link.line(), link.line()] == expected
         assert link.port.read_until(UNLOCK) == BANNER + UNLOCK
@@ -472,7 +505,9 @@ def test_hard_limit_raises_alarm_1_when_the_carriage_reaches_a_switch():
 def test_error_codes_follow_the_firmwares_checks(grbl):
     assert grbl.command("G0 Z") == [b"error:2\r\n"]
     assert grbl.command("G0 Z1.2.3") == [b"error:1\r\n"]
-    assert grbl.command("G2 Z1") == [b"error:20\r\n"]  # arcs: not emulated
+    assert grbl.command("G2 Z1") == [b"error:22\r\n"]  # arcs need a feed rate first
+    assert grbl.command("G38.2 Z-1") == [b"error:22\r\n"]  # so does probing
+    assert grbl.command("G38.1 Z-1") == [b"error:20\r\n"]
     assert grbl.command("G0 G1 Z1") == [b"error:24\r\n"]  # axis-command conflict first
     assert grbl.command("G17 G18") == [b"error:21\r\n"]
     assert grbl.command("G1 Z-1") == [b"error:22\r\n"]
@@ -606,10 +641,10 @@ def test_fault_spontaneous_reset_loses_the_position():
 def test_fault_disconnect_closes_the_pty():
     with _emulator(faults=Faults(disconnect_after=2)) as emulator:
         link = Link(emulator)
+        created_ns = os.stat(emulator.port).st_ctime_ns
         assert link.command("G21") == [b"ok\r\n"]
         assert link.command("G90") == [b"ok\r\n"]
-        time.sleep(0.3)
-        assert not os.path.exists(emulator.port)
+        assert _unplugged(emulator, created_ns)
         with pytest.raises(serial.SerialException):
             link.port.write(b"G21\n")
             link.port.read(1)
@@ -621,12 +656,10 @@ def test_fault_disconnect_cuts_the_board_mid_move_and_replug_powers_it_up():
     settings = GrblEmulatorSettings(time_scale=1.0)
     with GrblEmulator(settings, Faults(disconnect_after=1)) as emulator:
         link = Link(emulator)
+        created_ns = os.stat(emulator.port).st_ctime_ns
         assert link.command("G0 Z-10") == [b"ok\r\n"]
         link.port.write(b"G0 Z0\n?")
-        deadline = time.monotonic() + 2.0
-        while os.path.exists(emulator.port) and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert not os.path.exists(emulator.port)
+        assert _unplugged(emulator, created_ns)
         assert emulator.sent == BANNER + b"ok\r\n"  # no ok for G0 Z0, no status report
         with pytest.raises(serial.SerialException):
             link.port.read(1)
@@ -645,3 +678,130 @@ def test_fault_disconnect_cuts_the_board_mid_move_and_replug_powers_it_up():
         assert link.command("G4 P0") == [b"ok\r\n"]
         assert emulator.carriage_mm() == pytest.approx(stopped_mm - 1.0)
         link.port.close()
+
+
+# --- arcs and probing, as gc_execute_line and mc_arc / mc_probe_cycle do them ----------------
+
+
+def test_arc_errors_come_in_the_firmwares_order(grbl):
+    assert grbl.command("G2 X10 I5") == [b"error:22\r\n"]  # no feed rate: the first check
+    assert grbl.command("G2 F600") == [b"error:26\r\n"]  # an explicit arc needs axis words
+    assert grbl.command("G1 F600") == [b"ok\r\n"]  # sets the feed rate
+    assert grbl.command("G2 Z1") == [b"error:32\r\n"]  # no axis word in the G17 plane
+    assert grbl.command("G2 X10") == [b"error:35\r\n"]  # no offsets in the plane, no R
+    assert grbl.command("G2 X1 Y1 R0.1") == [b"error:34\r\n"]  # radius below half the chord
+    assert grbl.command("G2 X0 Y0 R1") == [b"error:33\r\n"]  # radius form: target is the start
+    assert grbl.command("G2 X10 I3") == [b"error:33\r\n"]  # end 7 mm from the centre, start 3
+    assert grbl.command("G2 X10 R5 I5") == [b"error:36\r\n"]  # radius form: I unused
+    assert grbl.command("G53 G2 X10 I5") == [b"error:30\r\n"]
+    assert grbl.command("$J=G2 X10 I5 F600") == [b"error:16\r\n"]
+    assert grbl.z() == 0.0 and grbl.status().group(1) == b"Idle"  # nothing moved
+
+
+def test_an_arc_runs_on_the_circle_in_chords_and_ends_at_its_target():
+    """A clockwise half circle from (0, 0) to (-10, 0) about (-5, 0) passes (-5, -5)."""
+    with _emulator(time_scale=0.5) as emulator:  # about a second of wall time
+        grbl = Link(emulator)
+        grbl.port.write(b"G2 X-10 Y0 I-5 J0 F1200\n")  # $110 caps the feed at 500 mm/min
+        seen, answered, state = [], False, b"Run"
+        while not answered or state != b"Idle":
+            grbl.port.write(b"?")
+            line = grbl.line()
+            if line == b"ok\r\n":  # once the last chord is in the 15-block planner
+                answered, line = True, grbl.line()
+            match = STATUS.fullmatch(line)
+            assert match, line
+            seen.append((float(match.group(3)), float(match.group(4))))
+            state = match.group(1)
+        assert seen[-1] == (-10.0, 0.0)
+        assert len(seen) > 10 and min(y for _, y in seen) < -4.0  # under the centre: clockwise
+        for x, y in seen:  # on the circle within the chord tolerance ($12 = 0.002) and a step
+            assert math.hypot(x + 5.0, y) == pytest.approx(5.0, abs=0.002 + 2 / 250)
+        assert grbl.command("$G")[0].startswith(b"[GC:G2 ")
+        grbl.close()
+
+
+def test_probing_without_a_probe_fails_as_the_firmware_does(grbl):
+    assert grbl.command("G38.2 F100") == [b"error:26\r\n"]  # no axis words
+    assert grbl.command("G38.2 Z0 F100") == [b"error:33\r\n"]  # target is the current position
+    assert grbl.command("G38.3 Z-1 F300") == [b"[PRB:0.000,0.000,-1.000:0]\r\n", b"ok\r\n"]
+    assert grbl.status().group(1) == b"Idle"  # G38.3: no contact is no error
+    assert grbl.command("G38.4 Z-2 F300") == [b"ALARM:4\r\n", b"ok\r\n"]  # not in contact
+    assert grbl.z() == -1.0  # no motion
+    assert grbl.command("G0 Z0") == [b"error:9\r\n"]  # ALARM:4 locks G-code
+    assert grbl.command("$X") == [b"[MSG:Caution: Unlocked]\r\n", b"ok\r\n"]
+    reply = grbl.command("G38.2 Z-2 F300")
+    assert reply == [b"ALARM:5\r\n", b"[PRB:0.000,0.000,-1.000:0]\r\n", b"ok\r\n"]
+    assert grbl.z() == -2.0  # moved the whole way: no contact
+    assert grbl.status().group(1) == b"Alarm"
+    assert b"[PRB:0.000,0.000,-1.000:0]\r\n" in grbl.command("$#")
+    assert grbl.command("$G")[0].startswith(b"[GC:G38.2 ")
+
+
+# --- overrides and a brown-out ------------------------------------------------------------
+
+
+def _peak_feed_mm_min(link: Link) -> float:
+    """The highest `FS:` feed while the machine runs."""
+    peak = 0.0
+    while (line := link.report()).startswith(b"<Run"):
+        peak = max(peak, float(line.split(b"FS:")[1].split(b",")[0]))
+    return peak
+
+
+def _next_overrides(link: Link) -> bytes:
+    """The `Ov:` of the next report, or of the one after when that one brings `WCO:` (GRBL
+    puts the overrides on the report after a `WCO:` one)."""
+    for _ in range(2):
+        if b"|Ov:" in (report := link.report()):
+            return report.split(b"|Ov:")[1].split(b"|")[0].rstrip(b">\r\n")
+        assert b"|WCO:" in report, report
+    raise AssertionError("no Ov: in the report after a WCO: one")
+
+
+def test_overrides_scale_the_feed_and_rapid_rates_and_show_in_the_next_report():
+    with _emulator(overrides=BENCH, time_scale=0.25) as emulator:  # moves of about 0.5 s
+        homed = Link(emulator)
+        assert homed.command("$H") == [b"ok\r\n"]
+        homed.port.write(b"\x92" * 9)  # feed -10 % nine times: the 10 % floor
+        assert _next_overrides(homed) == b"10,100,100"
+        assert homed.command("G1 Z-3 F600") == [b"ok\r\n"]
+        assert 50.0 <= _peak_feed_mm_min(homed) <= 60.0  # 10 % of 600 mm/min
+        homed.port.write(b"\x90\x96")  # feed back to 100 %, rapid 50 %
+        assert _next_overrides(homed) == b"100,50,100"
+        assert homed.command("G0 Z-11") == [b"ok\r\n"]
+        assert 250.0 <= _peak_feed_mm_min(homed) <= 300.0  # 50 % of the 600 mm/min rapid rate
+        assert homed.command("G1 Z-19 F600") == [b"ok\r\n"]
+        assert 550.0 <= _peak_feed_mm_min(homed) <= 600.0  # the feed override is 100 % again
+        homed.port.write(b"\x92\x18")
+        homed.port.read_until(BANNER)
+        assert emulator.overrides_pct() == (100, 100, 100)  # a reset restores them
+        homed.close()
+
+
+def test_a_power_cycle_halts_the_motion_and_loses_the_position_while_connected():
+    with _emulator(overrides=BENCH, time_scale=0.1) as emulator:
+        link = Link(emulator)
+        assert link.command("$H") == [b"ok\r\n"]
+        link.command("G53 G1 Z-15 F60")  # 1.4 s of wall time
+        assert _wait_state(link, b"Run").group(1) == b"Run"
+        emulator.power_cycle()
+        assert link.port.read_until(UNLOCK) == BANNER + UNLOCK  # no ALARM:3: a power-up
+        carriage_mm = emulator.carriage_mm()
+        assert link.status().group(0).startswith(b"<Alarm|MPos:0.000,0.000,0.000|")
+        assert link.command("$G")[0].startswith(b"[GC:")  # a round trip later: at rest
+        assert emulator.carriage_mm() == carriage_mm
+        assert -14.0 < carriage_mm - emulator.home_switch_mm < 0.0
+        link.close()
+
+
+def test_make_emulator_without_auto_reset_keeps_the_position_across_connections():
+    with make_emulator("grbl", SCALE, auto_reset=False) as emulator:
+        link = Link(emulator, greet=False)
+        assert link.command("G0 Z-2") == [b"ok\r\n"]
+        assert link.command("G4 P0") == [b"ok\r\n"]
+        link.close()
+        _wait_closed(emulator)  # the pty shows the port closed (EIO) only while none holds it
+        link = Link(emulator, greet=False)
+        assert link.z() == -2.0
+        link.close()

@@ -14,18 +14,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import tracemalloc
 
 import numpy as np
 import pytest
 
 from zcam.config.errors import InputError
+from zcam.config.recon import ReconOptions
 from zcam.recon.grids import inverse_gaps_mm
 from zcam.recon.masks import mask_from_name
 from zcam.recon.operator import DTYPE
 from zcam.recon.reconstruct import problem_from_plan
 from zcam.recon.registry import (
     register_solver,
+    solver_choices,
     solver_names,
     solver_spec,
     unregister_solver,
@@ -151,8 +154,9 @@ def test_a_solver_registered_by_a_test_runs_through_the_command_line(registered,
 def test_an_unknown_solver_is_refused_in_one_line_listing_the_registered_ones(stack, capsys):
     assert reconstruct(stack, "--solver", "nosuch", "--dry-run") == 2
     [line] = capsys.readouterr().err.strip().splitlines()
-    assert "--solver: expected one or more of " + ",".join(solver_names()) in line
-    with pytest.raises(InputError, match="solver: expected one of " + ", ".join(solver_names())):
+    assert line.endswith(f"--solver: expected {solver_choices()}, got 'nosuch'")
+    assert all(repr(name) in line for name in solver_names())
+    with pytest.raises(InputError, match=re.escape(f"solver: expected {solver_choices()}, got")):
         solver_spec("nosuch")
     with pytest.raises(InputError, match="already registered"):
         register_solver(solver_spec("sparsa"))
@@ -188,11 +192,11 @@ NULL = SolverSpec(
 def test_the_estimate_holds_what_each_solver_allocates(stack, name):
     """The solver's share of the estimate (its phases less those of a solver holding nothing)
     against tracemalloc's peak while it runs, from a cold operator (eigenpairs included)."""
-    options = dict(model="resampled", depth_range_mm=(10.0, 25.0), scene_margin=0)
-    setup = prepare(stack / "run", stack / "c.json", solver=name, **options)
+    options = ReconOptions(model="resampled", depth_range_mm=(10.0, 25.0), scene_margin=0)
+    setup = prepare(stack / "run", stack / "c.json", options.updated(solver=name))
     register_solver(NULL)
     try:
-        baseline = prepare(stack / "run", stack / "c.json", solver="null-memory", **options)
+        baseline = prepare(stack / "run", stack / "c.json", options.updated(solver="null-memory"))
     finally:
         unregister_solver("null-memory")
     modeled = max(
@@ -202,7 +206,7 @@ def test_the_estimate_holds_what_each_solver_allocates(stack, name):
     )
     problem = problem_from_plan(load_frames(setup), setup.geometry, setup.mask, setup.plan)
     spec = solver_spec(name)
-    options = {"rank": setup.estimate.deflation_rank} if spec.eigenpairs else {}
+    rank = {"rank": setup.estimate.deflation_rank} if spec.eigenpairs else {}
     tracemalloc.start()
     try:
         before, _ = tracemalloc.get_traced_memory()
@@ -213,7 +217,7 @@ def test_the_estimate_holds_what_each_solver_allocates(stack, name):
             max_iterations=3,
             tol=0,
             progress=False,
-            **options,
+            **rank,
         )
         _, peak = tracemalloc.get_traced_memory()
     finally:

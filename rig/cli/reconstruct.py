@@ -3,7 +3,7 @@
     zcam reconstruct RUN --calibration calibration.json --out VOLUME
         [--solver NAME] [--lambda X|auto] [--iters N] [--tol T]
         [--planes all|farthest|i,j,k] [--depth-range-mm A B] [--model sensor|resampled]
-        [--kernel mask|psf] [--bin N] [--roi X Y W H] [--scene-margin auto|N]
+        [--kernel mask|psf] [--bin N] [--roi X Y W H] [--scene-margin auto|full|N]
         [--overwrite] [--dry-run] [--json]
     zcam reconstruct RUN [RUN …] --calibration C --out DIR --lambda-rel 0.001,0.003,0.01
         [--solver sparsa,tikhonov] [--model sensor,resampled] [--scheduler tcp://host:8786]
@@ -12,7 +12,9 @@
 The frames' true gaps and drifts come from the calibration, evaluated at each frame's stage
 read-back; dark frames are averaged and subtracted. Defaults (solver, λ, iterations, tolerance,
 depth range, binning, region of interest, scene margin) come from the run's profile `[recon]`
-block. `--kernel psf` builds the kernel from the calibration's own point-source run, which
+block. `--solver` names a solver of recon's registry (an unknown name is refused listing the
+registered ones); `--lambda auto` chooses λ from the data (the discrepancy principle where the
+run knows its noise, else GCV; the volume's lambda.png shows the curve). `--kernel psf` builds the kernel from the calibration's own point-source run, which
 captures diffraction and fabrication errors that the ideal mask misses. `--planes` reconstructs
 from a subset of the frames, as a static sensor would see them. VOLUME holds volume.zarr
 (napari opens it), projections.png, slices.png and summary.json.
@@ -37,71 +39,68 @@ import argparse
 import json
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from zcam.config.errors import InputError
 from zcam.rig.storage.outputs import check_output_folder
 
+if TYPE_CHECKING:
+    from zcam.config.recon import ReconOptions
+
 log = logging.getLogger(__name__)
 
 SCENE_MARGIN_HELP = (
-    "voxels the scene extends past the measurement on each side, or auto: every point whose "
-    "shadow falls on the sensor at some gap, ⌈R·(1/D_min + 1/z_min)/δ⌉ (default: "
-    "recon.scene_margin, auto). Cost: at the paper's size (mseq-2-8 at 0.03 mm, 114×171 px, "
-    "5–10 mm) auto is 200 a side, a 514×571 scene (15× the voxels) and about 5× the time per "
-    "iteration; 0 is the measurement's own extent"
+    "how far the scene extends past the measurement on each side: auto (default, "
+    "recon.scene_margin), the field the measurement constrains well: every point whose shadow "
+    "covers the measurement's centre at every gap, ⌊R·(1/D_max + 1/z_max)/δ − (N−1)/2⌋ voxels "
+    "a side; full: every point whose shadow falls on the sensor at some gap, ⌈R·(1/D_min + "
+    "1/z_min)/δ⌉ a side; or N voxels (0: the measurement's own extent). Cost at the paper's "
+    "size (mseq-2-8 at 0.03 mm, 114×171 px, 5–10 mm): auto 45 and 15 a side, a 198×199 scene, "
+    "about 1.35× the time per iteration of 0; full 200 a side, 508×569, about 6×"
 )
 
 
-def _lambdas(option: str, text: str) -> list[float | str]:
-    """Numbers > 0 or `auto`, separated by commas."""
-    values: list[float | str] = []
+def _lambdas(option: str, text: str | None) -> list[float | str | None]:
+    """A comma list of numbers or `auto` (checked by the options model), or [None] for no
+    flag."""
+    if text is None:
+        return [None]
+    values: list[float | str | None] = []
     for item in (v.strip() for v in text.split(",") if v.strip()):
-        if item == "auto":
-            values.append(item)
-            continue
         try:
-            value = float(item)
+            values.append(item if item == "auto" else float(item))
         except ValueError:
-            raise InputError(
-                f"{option}: expected numbers separated by commas (or auto), got {text!r}"
-            ) from None
-        if not 0 < value < float("inf"):
-            raise InputError(
-                f"{option}: expected a finite value > 0 (or a comma list, or auto), got {text!r}"
-            )
-        values.append(value)
+            values = []
+            break
     if not values:
-        raise InputError(
-            f"{option}: expected a finite value > 0 (or a comma list, or auto), got {text!r}"
-        )
+        raise InputError(f"{option}: expected numbers (or auto) separated by commas, got {text!r}")
     return values
 
 
-def _names(option: str, text: str | None, allowed: tuple[str, ...]) -> list[str | None]:
+def _names(option: str, text: str | None) -> list[str | None]:
+    """A comma list of names (checked by the options model), or [None] for no flag."""
     if text is None:
         return [None]
     names = [v.strip() for v in text.split(",") if v.strip()]
-    bad = [n for n in names if n not in allowed]
-    if not names or bad:
-        raise InputError(f"{option}: expected one or more of {','.join(allowed)}, got {text!r}")
+    if not names:
+        raise InputError(f"{option}: expected one or more names separated by commas, got {text!r}")
     return list(names)
 
 
 def scene_margin(text: str) -> str | int:
-    """`auto` or a whole number of voxels ≥ 0."""
-    if text == "auto":
+    """`auto`, `full` or a whole number of voxels ≥ 0."""
+    if text in ("auto", "full"):
         return text
     try:
         value = int(text)
     except ValueError:
         value = -1
     if value < 0:
-        raise argparse.ArgumentTypeError(f"expected auto or a whole number ≥ 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected auto, full or a whole number ≥ 0, got {text!r}")
     return value
 
 
-def is_sweep(args: argparse.Namespace, settings: list[dict[str, Any]]) -> bool:
+def is_sweep(args: argparse.Namespace, settings: list[ReconOptions]) -> bool:
     """Several runs or settings, or a scheduler named: a sweep into DIR/<run>/<setting>/."""
     return not (
         len(args.run) == 1 and len(settings) == 1 and args.scheduler in (None, "sequential")
@@ -128,7 +127,7 @@ def check_out(args: argparse.Namespace, sweep: bool) -> None:
 
 
 def check_paths(args: argparse.Namespace) -> None:
-    """Refuse a missing --calibration and bad numbers before any work."""
+    """Refuse a missing --calibration before any work."""
     if args.calibration.is_dir():
         raise InputError(
             f"--calibration {args.calibration}: expected a calibration file (zcam calibrate --out), "
@@ -136,81 +135,63 @@ def check_paths(args: argparse.Namespace) -> None:
         )
     if not args.calibration.is_file():
         raise InputError(f"--calibration {args.calibration}: no such file")
-    if args.iters is not None and args.iters < 1:
-        raise InputError(f"--iters: expected ≥ 1, got {args.iters}")
-    if args.tol is not None and not 0 <= args.tol < float("inf"):
-        raise InputError(f"--tol: expected a finite value ≥ 0, got {args.tol}")
-    if args.bin is not None and args.bin < 1:
-        raise InputError(f"--bin: expected an integer ≥ 1, got {args.bin}")
-    if args.roi is not None and any(v < 0 for v in args.roi):
-        raise InputError(f"--roi: expected x y width height ≥ 0, got {args.roi}")
-    if args.depth_range_mm is not None:
-        near, far = args.depth_range_mm
-        if not (0 < near < far < float("inf")):
-            raise InputError(f"--depth-range-mm: expected 0 < A < B, got {near} {far}")
 
 
-def _settings(args: argparse.Namespace) -> list[dict[str, Any]]:
-    """Every (solver, λ, model) the options name, as reconstruct keywords."""
-    from zcam.recon.registry import solver_names
+def parse_options(args: argparse.Namespace) -> list[ReconOptions]:
+    """The options of every setting the flags name (a comma list in --solver, --lambda or
+    --model makes several), parsed into the options model, which checks them (and each solver
+    named against recon's registry)."""
+    from zcam.config.recon import ReconOptions
+    from zcam.rig.workflows.sweep import sweep_options
 
-    lambdas: list[float | str | None] = (
-        [None] if args.lambda_rel is None else list(_lambdas("--lambda", args.lambda_rel))
+    common = ReconOptions.from_keywords(
+        iterations=args.iters,
+        tol=args.tol,
+        kernel=args.kernel,
+        planes=args.planes,
+        depth_range_mm=tuple(args.depth_range_mm) if args.depth_range_mm else None,
+        binning=args.bin,
+        roi_px=tuple(args.roi) if args.roi else None,
+        scene_margin=args.scene_margin,
     )
-    solvers = _names("--solver", args.solver, solver_names())
-    models = _names("--model", args.model, ("sensor", "resampled"))
-    return [
-        {"solver": solver, "lambda_rel": lam, "model": model or "sensor"}
-        for model in models
-        for solver in solvers
-        for lam in lambdas
+    settings = [
+        {"solver": solver, "lambda_rel": lam, "model": model}
+        for model in _names("--model", args.model)
+        for solver in _names("--solver", args.solver)
+        for lam in _lambdas("--lambda", args.lambda_rel)
     ]
+    return sweep_options(common, settings)
 
 
-def _common(args: argparse.Namespace) -> dict[str, Any]:
-    return {
-        "iterations": args.iters,
-        "tol": args.tol,
-        "kernel": args.kernel,
-        "planes": args.planes,
-        "depth_range_mm": tuple(args.depth_range_mm) if args.depth_range_mm else None,
-        "binning": args.bin,
-        "roi_px": tuple(args.roi) if args.roi else None,
-        "scene_margin": args.scene_margin,
-    }
-
-
-def _dry_run(args: argparse.Namespace, settings: list[dict[str, Any]]) -> int:
+def _dry_run(args: argparse.Namespace, settings: list[ReconOptions]) -> int:
     from zcam.rig.workflows.reconstruct import prepare
 
     estimates = []
     for run in args.run:
-        for setting in settings:
-            setup = prepare(run, args.calibration, **setting, **_common(args))
+        for options in settings:
+            setup = prepare(run, args.calibration, options)
             estimates.append(setup.summary())
             if not args.json:
-                print(f"{run}: {setup.solver}, {setup.model}: {setup.estimate.describe()}")
+                print(
+                    f"{run}: {setup.options.solver}, {setup.options.model}: "
+                    f"{setup.estimate.describe()}"
+                )
     if args.json:
         print(json.dumps(estimates if len(estimates) > 1 else estimates[0], indent=2))
     return 0
 
 
-def _single(args: argparse.Namespace, setting: dict[str, Any]) -> int:
+def _single(args: argparse.Namespace, options: ReconOptions) -> int:
+    from zcam.rig.cli.acquire import show_progress
     from zcam.rig.workflows.reconstruct import check_memory, execute, prepare
 
-    setup = prepare(
-        args.run[0],
-        args.calibration,
-        **setting,
-        **_common(args),
-        allow_damaged=args.allow_damaged,
-    )
+    setup = prepare(args.run[0], args.calibration, options, allow_damaged=args.allow_damaged)
     log.info("estimate: %s", setup.estimate.describe())
     check_memory(setup)
-    result = execute(setup, progress=not getattr(args, "quiet", False))
+    result = execute(setup, progress=show_progress(args))
     result.write(args.out, overwrite=args.overwrite)
     summary = {**result.summary, "out": str(args.out)}
-    log.info("wrote %s/volume.zarr, projections.png, summary.json", args.out)
+    log.info("wrote %s: %s", args.out, ", ".join(sorted(p.name for p in args.out.iterdir())))
     if args.json:
         brief = {k: v for k, v in summary.items() if k != "history"}
         brief["final_objective"] = summary["history"]["objective"][-1]
@@ -225,19 +206,18 @@ def _single(args: argparse.Namespace, setting: dict[str, Any]) -> int:
     return 0
 
 
-def _sweep(args: argparse.Namespace, settings: list[dict[str, Any]]) -> int:
-    from zcam.rig.workflows.sweep import reconstruct_many
+def _sweep(args: argparse.Namespace, settings: list[ReconOptions]) -> int:
+    from zcam.rig.workflows.sweep import run_sweep
 
-    outcome = reconstruct_many(
+    outcome = run_sweep(
         args.run,
         args.calibration,
         args.out,
-        settings=settings,
+        settings,
         scheduler=None if args.scheduler in (None, "local", "sequential") else args.scheduler,
         use_dask=args.scheduler != "sequential",
         resume=args.resume,
         progress=not getattr(args, "quiet", False),
-        **_common(args),
     )
     if args.json:
         print(json.dumps(outcome.index, indent=2))
@@ -253,7 +233,7 @@ def _sweep(args: argparse.Namespace, settings: list[dict[str, Any]]) -> int:
 
 def _command(args: argparse.Namespace) -> int:
     check_paths(args)
-    settings = _settings(args)
+    settings = parse_options(args)
     sweep = is_sweep(args, settings)
     check_out(args, sweep)
     if args.dry_run:
@@ -351,7 +331,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "recon.roi, the whole frame)",
     )
     parser.add_argument(
-        "--scene-margin", type=scene_margin, metavar="auto|N", help=SCENE_MARGIN_HELP
+        "--scene-margin", type=scene_margin, metavar="auto|full|N", help=SCENE_MARGIN_HELP
     )
     parser.add_argument(
         "--dry-run",

@@ -1,82 +1,101 @@
 """Build the profile's devices: the one place where `rig` reaches `sim` (DESIGN.md §1, §6).
 
 `open_stage(profile)` returns the stage driver for the profile's `[stage]` block, not yet
-connected; it is a context manager that connects on entry and closes on exit:
+connected: the `StageBase` its registered backend names (`config.stage.STAGE_BACKENDS`),
+imported then, keeping the sensor `geometry.min_safe_gap_mm` behind the mask. It is a context
+manager that connects on entry and closes on exit:
 
     with open_stage(profile) as stage:
         stage.home()
         stage.move_to(7.5)
 
-With `port = "sim"` the matching controller emulator (sim.grbl, sim.zaber) is started on a
+With `port = "sim"` the emulator the backend names (sim.emulators) is started on a
 pseudo-terminal first and the real driver is pointed at its pty, so pyserial and the parsing
 code run exactly as on the bench. The result is then an `EmulatedStage`: the driver plus the
 emulator it owns (`stage.emulator`, whose `carriage_mm()` is the true carriage travel the
-virtual camera renders at), stopped when the stage is closed. The emulated controller takes
+virtual camera renders at), stopped when the stage is closed, which records the smallest true
+gap its carriage reached (`record_true_gap`). The emulated controller takes
 its rates, accelerations and steps per mm from the profile, its mechanics (steps error,
 backlash) from the sim truth and its faults from the profile's `[sim.stage_faults]` (unless
 the caller passes its own); `sim` is imported only inside these functions.
 
-A serial device (not `"sim"`, not a pyserial URL) is owned by this process while it is open
+A serial device (a serial backend's port, not `"sim"`, not a pyserial URL) is owned by this
+process while it is open
 (rig.devices.ownership, rig.devices.service): `open_stage` returns an `OwnedStage`, which takes
 the port's lock on connect (PortBusy naming the holder when another process has it) and serves
 a control socket through which `zcam stage PROFILE stop` reaches it. When the port is owned by
 the port-owning service (`zcam stage PROFILE serve`), it returns a `ServiceStage` instead, a
-Stage that sends each request to the service.
+Stage that sends each request to the service. A backend without a serial port gets its
+driver as it is.
 
-`open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open
-(`CAMERA_BACKENDS` maps each camera `kind` to the module and class of its driver, imported when
-the camera is opened, so that a stage command never loads OpenCV or numpy).
-
-`open_devices(profile, home)` is both together, connected and open, as the acquisition engine
-needs them: the simulated rig (`zcam.rig.devices.simulated`) when the profile says so, else the
-bench devices. A bench stage that needs homing is refused (`StageNotHomed`, naming `--home`)
-before the camera opens, unless `home` is set. The virtual camera with an emulator served on a
-pty by `zcam sim serve` (another process) renders at the stage's read-back (that emulator has
-ideal mechanics), so a bench profile can be tried end to end on it.
+`open_camera(profile)` returns the camera for the profile's `[camera]` block, not yet open: the
+driver that the block's registered backend names (`config.camera.CAMERA_BACKENDS`, which maps
+each camera `kind` to its settings model and the module and class of its driver), imported when
+the camera is opened, so that a stage command never loads OpenCV, numpy or a camera SDK. Both
+devices together, as the acquisition needs them, are `rig.devices.opener.open_devices`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import importlib
-import math
-from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager
-from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypedDict
+import json
+import os
+import warnings
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
-from zcam.config.camera import CameraSettings
+from zcam.config.camera import CameraBlock, camera_backend
 from zcam.config.errors import InputError
+from zcam.config.optics import GeometrySettings, SensorSettings
 from zcam.config.profile import Profile
-from zcam.config.stage import GrblStage, StageSettings, ZaberStage
-from zcam.rig.devices.grbl import GrblStageDriver
+from zcam.config.stage import SerialStageBlock, StageBackend, StageBlock, stage_backend
 from zcam.rig.devices.ownership import is_owned_port
 from zcam.rig.devices.service import OwnedStage, ServiceStage, service_stage
-from zcam.rig.devices.stage import Stage, check_sim_camera, not_homed
-from zcam.rig.devices.zaber import ZaberStageDriver
+from zcam.rig.devices.stage import EmulatedController, StageBase
+from zcam.rig.errors import CameraError, StageError
 
 if TYPE_CHECKING:
     from zcam.rig.devices.camera import Camera
     from zcam.sim.faults import Faults
-    from zcam.sim.grbl import GrblEmulator, GrblEmulatorSettings
     from zcam.sim.truth import Truth
-    from zcam.sim.zaber import ZaberEmulator
-
-StageDriver = GrblStageDriver | ZaberStageDriver
 
 
-def stage_driver(settings: StageSettings, port: str | None = None) -> StageDriver:
-    """The driver for a stage block, talking to `port` (default: the block's), unconnected."""
-    if isinstance(settings, GrblStage):
-        return GrblStageDriver(settings, port=port)
-    if isinstance(settings, ZaberStage):
-        return ZaberStageDriver(settings, port=port)
-    raise InputError(f"stage.kind: expected 'grbl' or 'zaber', got {settings.kind!r}")
+def _imported(kind: str, path: str, backend: StageBackend) -> Any:
+    """The object a registry entry names (`module:name`), imported now. A library that is not
+    installed is a `StageError` naming the extra to install."""
+    module_name, _, name = path.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if backend.sdk is None or missing != backend.sdk.split(".")[0]:
+            raise
+        raise StageError(
+            f"stage.kind {kind!r}",
+            "open",
+            detail=f"needs {backend.sdk}, which is not installed here: "
+            f"pip install 'zcam[{backend.extra}]'",
+        ) from None
+    return getattr(module, name)
+
+
+def stage_driver(
+    settings: StageBlock, port: str | None = None, geometry: GeometrySettings | None = None
+) -> StageBase:
+    """The driver its registered backend names for a stage block, unconnected: talking to
+    `port` (a serial backend; default: the block's), keeping the sensor
+    `geometry.min_safe_gap_mm` behind the mask when `geometry` is given."""
+    backend = stage_backend(settings.kind)
+    driver_class = _imported(settings.kind, backend.driver, backend)
+    options: dict[str, Any] = {"geometry": geometry}
+    if port is not None:
+        options["port"] = port
+    driver: StageBase = driver_class(settings, **options)
+    return driver
 
 
 def open_stage(
-    source: Profile | StageSettings,
+    source: Profile | StageBlock,
     *,
     faults: Faults | None = None,
     truth: Truth | None = None,
@@ -86,13 +105,14 @@ def open_stage(
 
     `faults`, `truth` and `time_scale` apply to the emulator only (`port = "sim"`); without
     them it uses the profile's `[sim]` block (its `stage_faults`, ideal mechanics, its time
-    scale).
+    scale). A stage of a profile keeps its sensor `geometry.min_safe_gap_mm` behind the mask.
     """
     settings = source.stage if isinstance(source, Profile) else source
+    geometry = source.geometry if isinstance(source, Profile) else None
     if not settings.is_sim:
-        if not is_owned_port(settings.port):
-            return stage_driver(settings)
-        return service_stage(settings) or OwnedStage(stage_driver(settings))
+        if not isinstance(settings, SerialStageBlock) or not is_owned_port(settings.port):
+            return stage_driver(settings, geometry=geometry)
+        return service_stage(settings) or OwnedStage(stage_driver(settings, geometry=geometry))
     sim = source.sim if isinstance(source, Profile) else None
     if time_scale is None:
         time_scale = sim.time_scale if sim is not None else 1.0
@@ -106,89 +126,58 @@ def open_stage(
         true_gap_mm = truth.true_gap_mm
     elif isinstance(source, Profile):
         true_gap_mm = source.geometry.gap_mm  # ideal mechanics: the carriage is the reading
-    return EmulatedStage(stage_driver(settings, port=emulator.port), emulator, true_gap_mm)
-
-
-class _Mechanics(TypedDict):
-    """The emulator settings both controllers share: timing and the sim truth's mechanics."""
-
-    time_scale: float
-    steps_error_rel: float
-    backlash_mm: float
+    driver = stage_driver(settings, port=emulator.port, geometry=geometry)
+    return EmulatedStage(driver, emulator, true_gap_mm)
 
 
 def _start_emulator(
-    settings: StageSettings, faults: Faults | None, truth: Truth | None, time_scale: float
-) -> GrblEmulator | ZaberEmulator:
-    mechanics: _Mechanics = {
-        "time_scale": time_scale,
-        "steps_error_rel": truth.steps_error_rel if truth is not None else 0.0,
-        "backlash_mm": truth.backlash_mm if truth is not None else 0.0,
-    }
-    if isinstance(settings, GrblStage):
-        from zcam.sim.grbl import GrblEmulator
-
-        grbl_config = grbl_emulator_settings(settings, **mechanics)
-        emulator: GrblEmulator | ZaberEmulator = GrblEmulator(grbl_config, faults)
-    else:
-        from zcam.sim.zaber import ZaberEmulator, ZaberEmulatorSettings
-
-        zaber_config = ZaberEmulatorSettings(
-            address=settings.address,
-            microstep_mm=1.0 / settings.microsteps_per_mm,
-            max_speed_mm_s=settings.max_speed_mm_s,
-            accel_mm_s2=settings.accel_mm_s2,
-            travel_mm=max(20.0, settings.soft_limits_mm[1] + 1.0),
-            **mechanics,
-        )
-        emulator = ZaberEmulator(zaber_config, faults)
+    settings: StageBlock, faults: Faults | None, truth: Truth | None, time_scale: float
+) -> EmulatedController:
+    emulator = stage_emulator(
+        settings,
+        faults,
+        time_scale=time_scale,
+        steps_error_rel=truth.steps_error_rel if truth is not None else 0.0,
+        backlash_mm=truth.backlash_mm if truth is not None else 0.0,
+    )
     emulator.start()
     return emulator
 
 
-SIM_GRBL_SETTINGS: dict[int, float] = {20: 1.0, 21: 1.0, 22: 1.0}
-"""The simulated bench rig's controller: soft limits, hard limits and homing enabled."""
+def stage_emulator(
+    settings: StageBlock, faults: Faults | None = None, **options: Any
+) -> EmulatedController:
+    """The controller a stage block describes, as the emulator its registered backend names
+    (not started; `sim.emulators`); `options` go to the emulator's settings (time scale,
+    mechanics, `auto_reset`). What `port = "sim"` and `zcam sim serve --profile` start. A
+    backend without an emulator is refused (InputError) listing those with one."""
+    from zcam.sim.emulators import emulator_function
+
+    emulator: EmulatedController = emulator_function(settings.kind)(settings, faults, **options)
+    return emulator
 
 
-def grbl_emulator_settings(
-    settings: GrblStage,
-    *,
-    time_scale: float = 1.0,
-    steps_error_rel: float = 0.0,
-    backlash_mm: float = 0.0,
-    **extra: Any,
-) -> GrblEmulatorSettings:
-    """The emulated GRBL controller of a stage block: the simulated bench rig's `$` settings
-    (`SIM_GRBL_SETTINGS`), the block's rates, steps per mm, homing direction and pull-off, a
-    travel (`$13x`) whose workspace covers the soft limits, then the block's own
-    `controller_settings`. Homing leaves the motor at the home reading scaled by the steps
-    error, so the carriage is at 0 at stage reading 0 (where sim.truth's D0 is the gap).
-    `extra` goes to `GrblEmulatorSettings` (`auto_reset`, `boot_s`, …)."""
-    from zcam.sim.grbl import GrblEmulatorSettings
+TRUE_GAP_LOG_ENV = "ZCAM_SIM_TRUE_GAP_LOG"
 
-    axis = settings.axis_index
-    low, high = settings.soft_limits_mm
-    far_mm = low if settings.home_sign > 0 else high
-    travel_mm = max(20.0, math.ceil(abs(settings.switch_reading_mm - far_mm)) + 1.0)
-    overrides = (
-        SIM_GRBL_SETTINGS
-        | {
-            110 + axis: settings.max_speed_mm_s * 60.0,
-            120 + axis: settings.accel_mm_s2,
-            130 + axis: travel_mm,
-        }
-        | settings.derived_controller_settings()
-        | settings.controller_settings_by_number()
-    )
-    return GrblEmulatorSettings(
-        stage_axis=settings.axis,
-        overrides=overrides,
-        time_scale=time_scale,
-        steps_error_rel=steps_error_rel,
-        backlash_mm=backlash_mm,
-        home_motor_mm=settings.home_reading_mm * (1.0 + steps_error_rel),
-        **extra,
-    )
+
+def record_true_gap(
+    stage: str, span_mm: tuple[float, float], true_gap_mm: Callable[[float], float]
+) -> float:
+    """The smallest true gap (mm) over the carriage span of a simulated stage (the gap is linear
+    in the carriage, so it is at one end), logged to `$ZCAM_SIM_TRUE_GAP_LOG` when set; a gap
+    ≤ 0 (the sensor at or past the mask) also warns."""
+    min_gap_mm = min(true_gap_mm(span_mm[0]), true_gap_mm(span_mm[1]))
+    if path := os.environ.get(TRUE_GAP_LOG_ENV):
+        record = {"stage": stage, "carriage_span_mm": list(span_mm), "min_true_gap_mm": min_gap_mm}
+        with open(path, "a", encoding="utf-8") as log_file:
+            log_file.write(json.dumps(record) + "\n")
+    if not min_gap_mm > 0:
+        warnings.warn(
+            f"{stage}: the simulated sensor reached a true gap of {min_gap_mm:.4f} mm (at or "
+            "past the mask)",
+            stacklevel=2,
+        )
+    return min_gap_mm
 
 
 class EmulatedStage:
@@ -196,8 +185,8 @@ class EmulatedStage:
 
     def __init__(
         self,
-        driver: StageDriver,
-        emulator: Any,
+        driver: StageBase,
+        emulator: EmulatedController,
         true_gap_mm: Callable[[float], float] | None = None,
     ) -> None:
         self.driver = driver
@@ -215,6 +204,11 @@ class EmulatedStage:
     def needs_homing(self) -> bool:
         """Whether the driver refuses moves until homed."""
         return self.driver.needs_homing
+
+    @property
+    def reference(self) -> str:
+        """What the driver's reading is relative to (rig.devices.stage.REFERENCES)."""
+        return self.driver.reference
 
     def carriage_mm(self) -> float:
         """The true carriage travel from stage zero (what the virtual camera renders at)."""
@@ -247,91 +241,48 @@ class EmulatedStage:
 
     def close(self) -> None:
         """Close the driver, then stop the emulator and record the smallest true gap it saw
-        (`rig.devices.simulated.record_true_gap`). Safe to call twice."""
+        (`record_true_gap`). Safe to call twice."""
         try:
             self.driver.close()
         finally:
             self.emulator.stop()
             if self.true_gap_mm is not None:
-                from zcam.rig.devices.simulated import record_true_gap
-
                 gap_mm = self.true_gap_mm
                 self.true_gap_mm = None
                 record_true_gap(self.name, self.emulator.carriage_span_mm(), gap_mm)
 
 
-OpenedStage = StageDriver | EmulatedStage | OwnedStage | ServiceStage
+OpenedStage = StageBase | EmulatedStage | OwnedStage | ServiceStage
 """What `open_stage` returns: a driver (a URL port), an owned port's driver, a port-owning
 service's client, or a driver with its emulator; a context manager."""
 
 
-CAMERA_BACKENDS: dict[str, tuple[str, str]] = {
-    "opencv": ("zcam.rig.devices.opencv_camera", "OpenCVCameraDriver"),
-}
-
-
-def open_camera(source: Profile | CameraSettings) -> Camera:
-    """The camera of a profile (or of a camera block), not yet open."""
-    settings = source.camera if isinstance(source, Profile) else source
-    backend = CAMERA_BACKENDS.get(settings.kind)
-    if backend is None:
+def open_camera(source: Profile | CameraBlock, sensor: SensorSettings | None = None) -> Camera:
+    """The camera of a profile (or of a camera block, with `sensor` or the default sensor
+    block), not yet open: the driver its registered backend names (`config.camera`), imported
+    now. A backend whose SDK is not installed is a `CameraError` naming the extra to install."""
+    if isinstance(source, Profile):
+        settings, sensor = source.camera, source.sensor
+    else:
+        settings = source
+    backend = camera_backend(settings.kind)
+    if backend.driver is None:
         raise InputError(
-            f"camera.kind: {settings.kind!r} has no backend here; the virtual camera is wired "
-            "in by the simulated rig"
+            f"camera.kind: {settings.kind!r} renders at an emulated stage's position; the "
+            "simulated rig opens it (stage.port = 'sim', or the pty of zcam sim serve)"
         )
-    module, name = backend
-    driver: Callable[[Any], Camera] = getattr(importlib.import_module(module), name)
-    return driver(settings)
-
-
-@dataclass
-class Devices:
-    """A connected stage and an open camera; simulated rigs also write their truth."""
-
-    stage: Stage
-    camera: Camera
-    write_truth: Callable[[Path], object] | None = None
-
-
-DeviceOpener = Callable[[Profile, bool], AbstractContextManager[Devices]]
-"""(profile, home first) → a context holding the profile's devices, ready to move."""
-
-
-@contextlib.contextmanager
-def open_devices(profile: Profile, home: bool) -> Iterator[Devices]:
-    """The profile's stage and camera: the simulated rig, or the bench devices.
-
-    A simulated controller loses its position whenever its port opens (as an Arduino does),
-    so the simulated stage is homed whenever its driver says it needs to be; a bench stage is
-    homed only when asked.
-    """
-    check_sim_camera(profile.camera.kind, profile.stage.port)
-    if profile.stage.is_sim:
-        from zcam.rig.devices.simulated import open_sim_rig
-
-        with open_sim_rig(profile) as rig:
-            rig.start(home)
-            yield Devices(rig.stage, rig.camera, rig.write_truth)
-        return
-    stage = open_stage(profile)
-    camera: Camera | None = None
-    write_truth: Callable[[Path], object] | None = None
+    module_name, _, class_name = backend.driver.partition(":")
     try:
-        stage.connect()
-        if home:
-            stage.home()
-        elif stage.needs_homing:
-            raise not_homed(stage.name)
-        if profile.camera.kind == "sim":
-            from zcam.rig.devices.simulated import camera_at_reading
-
-            camera, write_truth = camera_at_reading(profile, stage.position)
-        else:
-            camera = open_camera(profile)
-        camera.open()
-        yield Devices(stage, camera, write_truth)
-    finally:
-        if camera is not None:
-            with contextlib.suppress(Exception):
-                camera.close()
-        stage.close()
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if backend.sdk is None or missing != backend.sdk.split(".")[0]:
+            raise
+        raise CameraError(
+            f"camera.kind {settings.kind!r}",
+            "open",
+            detail=f"needs {backend.sdk}, which is not installed here: "
+            f"pip install 'zcam[{backend.extra}]'",
+        ) from None
+    driver: Callable[[Any, SensorSettings], Camera] = getattr(module, class_name)
+    return driver(settings, sensor if sensor is not None else SensorSettings())

@@ -33,27 +33,55 @@ is acknowledged and a `?` read-back reports Idle at the rounded target within th
 (plus half the report's last digit); then the settle time passes. Positions reported in inches
 (`$13=1`, 4 decimals) are converted.
 
-Safety. A target outside the soft limits or the controller's workspace is refused before any
+Safety. The rules every stage keeps (soft limits, the safe gap, the unhomed refusal, the homing
+and read-back checks, the stop flag) are `StageBase`'s (rig.devices.stage); this driver adds its
+protocol's. A target outside the soft limits or the controller's workspace is refused before any
 byte is sent; so is a homing cycle that would cross the soft limits (`check_homing_move`, with
-the controller's own `$23`). A banner that arrives unasked means the controller reset and lost
-its position: moves are refused until `home()` or `unlock()` (the user's explicit `$X`). An alarm
-on connect locks moves the same way; `$X` is never sent on the driver's own initiative. Startup
-lines that change units or distance mode or move are refused on connect.
+the controller's own `$23`). Startup lines that change units or distance mode or move are
+refused on connect.
+
+Trusting a position (DESIGN.md §6). MPos restarts at 0 wherever the carriage is whenever the
+controller resets (an Arduino resets GRBL each time its port opens; `$22=0` does not lock it
+afterwards), so with a homing cycle (`homing = "cycle"`) a reading is trusted only once this
+driver has seen `$H` complete since the controller's last reset (`reference` "homed"): every
+connection starts unhomed, and moves are refused (StageNotHomed) until `home()`, or `unlock()`
+(the user's explicit `$X`: "unverified"). A profile with a homing cycle is refused against a
+controller with `$22=0`, one without (`homing = "none"`, readings relative to the carriage at
+the controller's last power-up or reset: "power-up") against `$22=1`. A reset that shows itself
+later, by its banner or its `[MSG:'$H'|'$X' to unlock]`, marks the position lost: moves are
+refused until `home()` (or `unlock()`), and when it arrives while a line of the driver's is
+pending (which the reset controller may have taken as a motion from its new zero) the driver
+soft-resets it at once, so nothing keeps moving. An alarm locks moves the same way; `$X` is
+never sent on the driver's own initiative.
+
+Overrides and timeouts. Another program may have left the feed or rapid override at another
+value (`Ov:` in a status report; it survives between connections on a board that does not
+reset): before its first move, and whenever a report shows them off 100 %, the driver sets both
+back to 100 % (real-time 0x90 and 0x95), as it sets G21 and G90 in every block, so that its
+timeouts and the plan's estimates hold. A move that times out while the controller still moves
+is stopped (feed hold, wait for rest, the `stop()` sequence) and the error says so.
+
+`$10=0` (reports in WPos). MPos is WPos + WCO; GRBL sends `WCO:` on the first report after a
+reset, right after an offset changes, and at least every 10th report (30th while busy), so the
+driver asks `?` again until a report with `WCO:` has come (it never writes `$10`, an EEPROM
+setting that other software may rely on).
 """
 
 from __future__ import annotations
 
 import logging
 import re
-import threading
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import TypeVar
 
+from zcam.config.optics import GeometrySettings
+from zcam.config.stage import GRBL_READBACK_MM, round_half_away
 from zcam.config.stage import GrblStage as GrblSettings
-from zcam.config.stage import round_half_away
-from zcam.rig.devices.stage import check_homing_move, check_soft_limits
+from zcam.rig.devices.stage import Reached, StageBase
 from zcam.rig.devices.timing import move_duration_s
 from zcam.rig.devices.transport import SerialTransport, TransportClosed
 from zcam.rig.errors import (
@@ -61,17 +89,22 @@ from zcam.rig.errors import (
     StageDisconnected,
     StageError,
     StageLimit,
+    StageNotHomed,
     StageRejected,
     StageTimeout,
 )
 
 log = logging.getLogger(__name__)
 
+_T = TypeVar("_T")
+
 SUPPORTED_VERSION = "1.1"
 STATUS_QUERY = b"?"
 FEED_HOLD = b"!"
 CYCLE_START = b"~"
 SOFT_RESET = b"\x18"
+FEED_OVERRIDE_100 = b"\x90"
+RAPID_OVERRIDE_100 = b"\x95"
 TRANSIENT_RETRIES = 2
 MM_PER_INCH = 25.4
 _READ_SLICE_S = 0.05
@@ -83,6 +116,12 @@ _MOVING = ("Run", "Jog", "Home")
 _IDENTIFIABLE = ("Idle", "Alarm")  # $I and $N answer error:8 in any other state
 _RESETTING_ALARMS = (3, 6, 7, 8, 9, 10)  # the controller resets (banner) right after these
 _STOP_COMMANDS = ("!", "~", "ctrl-x")
+_UNINTERRUPTED = (*_STOP_COMMANDS, "?")  # a status query ends within its reply timeout, and a
+# stop waits for it rather than fail it (the virtual camera reads the position as it captures)
+_QUERIES = ("?", "!", "~", "ctrl-x", "probe", "watch")  # a reset seen here stops nothing
+_LOSSLESS_ALARMS = (2, 4, 5)  # soft limit, probe: GRBL keeps the machine position
+_WCO_REPORTS = 31  # GRBL sends WCO: at least every 30th report, even while busy
+_UNLOCK_MESSAGE = "to unlock"
 
 ERROR_MESSAGES: dict[int, str] = {
     1: "G-code words consist of a letter and a value; letter was not found",
@@ -320,14 +359,23 @@ class MachineMap:
         return self.home_reading_mm + steps / self.steps_per_mm
 
 
-class GrblStageDriver:
-    """The Stage (rig.stage) for one axis of a GRBL 1.1 controller."""
+class GrblStageDriver(StageBase):
+    """The Stage (rig.stage) for one axis of a GRBL 1.1 controller: its wire protocol below a
+    `StageBase`, which checks the rules."""
 
-    def __init__(self, settings: GrblSettings, port: str | None = None, name: str = "") -> None:
-        self.settings = settings
+    HOME_COMMAND = "$H"
+    HOMING_HINT = "check $23, $27 and the firmware's homing options"
+    settings: GrblSettings
+
+    def __init__(
+        self,
+        settings: GrblSettings,
+        port: str | None = None,
+        name: str = "",
+        geometry: GeometrySettings | None = None,
+    ) -> None:
         self.port = port or settings.port
-        self.name = name or f"grbl:{self.port}"
-        self.soft_limits_mm = settings.soft_limits_mm
+        super().__init__(settings, name or f"grbl:{self.port}", geometry)
         self.axis_index = "XYZ".index(settings.axis)
         self.transport = SerialTransport(self.port, settings.baudrate)
         self.controller_settings: dict[int, float] = {}
@@ -335,17 +383,16 @@ class GrblStageDriver:
         self.build_options = ""
         self.modal: tuple[str, ...] = ()
         self.alarm_code: int | None = None
-        self.found_state = ""
-        self.state_note = ""
         self._firmware = ""
         self._banner = ""
         self._identified = False
         self._alarm_lock = False
-        self._position_lost = False
         self._expect_reset = False
+        self._after_banner = False
+        self._overrides_reset = False
+        self.overrides: tuple[int, ...] | None = None
         self._dirty = False
         self._marker = 0
-        self._stop_requested = threading.Event()
         self._last_position_mm: float | None = None
         self._wco_mm: tuple[float, ...] | None = None
         self._map: MachineMap | None = None
@@ -357,26 +404,18 @@ class GrblStageDriver:
         """Banner and build info, e.g. `Grbl 1.1h ['$' for help]; VER:1.1h.20190830:; OPT:…`."""
         return self._firmware
 
-    @property
-    def needs_homing(self) -> bool:
-        """True after a spontaneous reset or an alarm, until `home()` or `unlock()`."""
-        return self._position_lost or self.alarm_code is not None or self._alarm_lock
+    def _locked(self) -> bool:
+        """An alarm, or the alarm lock after a reset, refuses moves until home() or unlock()."""
+        return self.alarm_code is not None or self._alarm_lock
 
     @property
     def identified(self) -> bool:
         """Whether the firmware, settings and startup lines have been read (and checked)."""
         return self._identified
 
-    def __enter__(self) -> GrblStageDriver:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     # connection
 
-    def connect(self) -> None:
+    def _do_connect(self) -> None:
         """Open the port, find out the controller's state with `?`, identify it when it is idle
         or in alarm, and check its settings against the profile."""
         try:
@@ -386,18 +425,19 @@ class GrblStageDriver:
         with self.transport.lock:
             self._banner, self._identified, self._map = "", False, None
             self.alarm_code, self._alarm_lock = None, False
+            self._overrides_reset, self.overrides, self._wco_mm = False, None, None
             self._connect_once()
 
-    def _retry_transient(self, what: str, attempt: Callable[[], None]) -> None:
+    def _retry_transient(self, what: str, attempt: Callable[[], _T]) -> _T:
         for tries_left in range(TRANSIENT_RETRIES, -1, -1):
             try:
-                attempt()
-                return
+                return attempt()
             except (StageTimeout, StageRejected) as exc:
                 if tries_left == 0 or not _transient(exc):
                     raise
                 self._dirty = True
                 log.warning("%s: %s failed (%s); retrying", self.name, what, exc)
+        raise AssertionError("unreachable: the last try re-raises")
 
     def _connect_once(self) -> None:
         status = self._probe("connect", self.settings.connect_timeout_s)
@@ -416,6 +456,7 @@ class GrblStageDriver:
             )
         self.found_state = status.state
         powered_up = bool(self._banner) and not note
+        self.reset_on_connect = bool(self._banner)
         if status.state == "Alarm":
             self._alarm_lock = True
             if powered_up:
@@ -446,8 +487,8 @@ class GrblStageDriver:
                 if reply.kind is ReplyKind.BANNER:
                     self._banner = reply.line
                 elif reply.kind is ReplyKind.ALARM:
-                    self.alarm_code = reply.code
-                elif reply.kind is ReplyKind.MESSAGE and "unlock" in reply.value:
+                    self._record_alarm(reply.code)
+                elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
                     self._alarm_lock = True
                 elif reply.status is not None:
                     return reply.status
@@ -506,7 +547,8 @@ class GrblStageDriver:
                     f"moves the machine after every reset; clear it with `$N{line_number}=`",
                 )
         expected = profile.derived_controller_settings() | profile.controller_settings_by_number()
-        for number, wanted in sorted(expected.items()):
+        # $22 first: on a controller that cannot home, the homing settings say nothing
+        for number, wanted in sorted(expected.items(), key=lambda item: (item[0] != 22, item)):
             have = s.get(number)
             if have is None:
                 raise StageRejected(self.name, "$$", "", f"controller does not report ${number}")
@@ -517,6 +559,8 @@ class GrblStageDriver:
                     same = int(have) == int(wanted)
             else:
                 same = abs(have - wanted) <= 1e-6 * max(1.0, abs(wanted))
+            if not same and number == 22:
+                raise StageRejected(self.name, "$$", f"$22={have:g}", _homing_mismatch(profile))
             if not same:
                 raise StageRejected(
                     self.name,
@@ -535,6 +579,8 @@ class GrblStageDriver:
         s, i = self.controller_settings, self.axis_index
         steps, travel, pulloff = s[100 + i], s.get(130 + i, 0.0), s.get(27, 1.0)
         negative = bool(int(s.get(23, 0)) & (1 << i))
+        if not self.settings.homes:  # readings are MPos, from the carriage at the last reset
+            return MachineMap(0.0, steps, 0.0, None)
         if "Z" in self.build_options:  # homing force origin: MPos 0 at home
             home_mpos = 0.0
             workspace = (0.0, travel) if negative else (-travel, 0.0)
@@ -548,37 +594,119 @@ class GrblStageDriver:
             home_reading - home_mpos, steps, home_reading, workspace if limited else None
         )
 
-    def close(self) -> None:
-        """Release the port. Safe to call twice."""
+    def _do_close(self) -> None:
         self.transport.close()
+
+    def notice_unasked(self) -> bool:
+        """Read the lines the controller sent while no command was under way (a service calls
+        this between requests): a banner or an alarm-lock message marks the position lost at
+        once. True when the position was lost by what was read."""
+        with self.transport.lock:
+            lost = self._position_lost
+            while True:
+                try:
+                    line = self.transport.read_line(_PROBE_INTERVAL_S / 5)
+                except TransportClosed as exc:
+                    raise StageDisconnected(self.name, "watch", detail=str(exc)) from exc
+                if line is None:
+                    return self._position_lost and not lost
+                try:
+                    reply = parse_reply(line)
+                except GrblReplyError:
+                    self._dirty = True
+                    continue
+                if reply.kind is ReplyKind.BANNER:
+                    self._on_banner("watch", reply, pending=False)
+                elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
+                    self._on_unlock_message("watch", reply, pending=False)
+                elif reply.kind is ReplyKind.ALARM:
+                    self._note_alarm(reply)
+                elif reply.status is not None:
+                    self._note_report(reply.status)
+                else:
+                    self._dirty = True  # a late reply: resynchronise before the next line
 
     # motion
 
-    def move_to(self, position_mm: float, settle_s: float = 0.0) -> float:
-        """Move to an absolute reading inside the soft limits; return the read-back (mm)."""
-        check_soft_limits(self.name, "move", position_mm, self.soft_limits_mm)
-        self._refuse_while_stopping("move")
-        with self.transport.lock:
-            machine = self._ready("move")
-            target_mm = machine.quantize_mm(position_mm)
-            mpos_mm = machine.mpos_mm(target_mm)
-            decimals = 4 if machine.steps_per_mm <= 5000 else 5
-            feed = self._max_speed_mm_s * 60
-            command = f"G21 G90 G53 G1 {self.settings.axis}{mpos_mm:.{decimals}f} F{feed:.1f}"
-            self._check_workspace(command, mpos_mm, machine)
-            start_mm = self._last_position_mm
-            if start_mm is None:
-                start_mm = self._reading(self._status(command))
+    def _motion_lock(self) -> AbstractContextManager[object]:
+        """A move holds the port until it ends (the stop's real-time bytes still go out)."""
+        return self.transport.lock
+
+    def _ready_for_motion(self, command: str) -> None:
+        """Input that arrived meanwhile (a banner among it) counts before a move; a controller
+        busy since before this connection is identified once idle (or refused), and check
+        mode refused."""
+        self._drain(command)
+        if self._position_lost or self._locked():
+            return  # the base refuses it as unhomed
+        self._ensure_identified(command)
+        if self.found_state == "Check":
+            raise StageRejected(self.name, command, "<Check>", STATE_NOTES["Check"])
+
+    def _do_move_to(self, target_mm: float) -> Reached:
+        machine = self._require_map()
+        target_mm = machine.quantize_mm(target_mm)
+        mpos_mm = machine.mpos_mm(target_mm)
+        decimals = 4 if machine.steps_per_mm <= 5000 else 5
+        feed = self._max_speed_mm_s * 60
+        command = f"G21 G90 G53 G1 {self.settings.axis}{mpos_mm:.{decimals}f} F{feed:.1f}"
+        self._check_workspace(command, mpos_mm, machine)
+        self._reset_overrides(command)
+        start_mm = self._last_position_mm
+        if start_mm is None:
+            start_mm = self._reading(self._status(command))
+        motion_s = move_duration_s(target_mm - start_mm, self._max_speed_mm_s, self._accel_mm_s2)
+        try:
             self._command(command, self.settings.reply_timeout_s)
-            motion_s = move_duration_s(
-                target_mm - start_mm, self._max_speed_mm_s, self._accel_mm_s2
-            )
             self._command("G4 P0", motion_s + self.settings.timeout_margin_s)
-            readback_mm = self._settled_position(command, target_mm)
-            self.found_state, self.state_note = "Idle", ""
-        if settle_s > 0:
-            time.sleep(settle_s)
-        return readback_mm
+        except StageTimeout as exc:
+            raise self._stopped_after_timeout(command, exc) from exc
+        reached = self._settled_position(command, target_mm)
+        self.found_state, self.state_note = "Idle", ""
+        return reached
+
+    def _reset_overrides(self, command: str) -> None:
+        """Feed and rapid overrides back to 100 % (real-time bytes) before the first move and
+        whenever a report showed them elsewhere: the timeouts assume the programmed feed."""
+        off = self.overrides is not None and self.overrides[:2] != (100, 100)
+        if self._overrides_reset and not off:
+            return
+        if off and self.overrides is not None:
+            feed, rapid = self.overrides[:2]
+            log.warning(
+                "%s: feed override %d %%, rapid override %d %% (Ov:, left by another program); "
+                "set back to 100 %%",
+                self.name,
+                feed,
+                rapid,
+            )
+        self._write(FEED_OVERRIDE_100 + RAPID_OVERRIDE_100, command)
+        self._overrides_reset, self.overrides = True, None
+
+    def _stopped_after_timeout(self, command: str, exc: StageTimeout) -> StageTimeout:
+        """The error for a move that timed out: first stop the stage if it still moves (feed
+        hold, then the stop sequence), and say what happened."""
+        detail = exc.detail
+        try:
+            state = self._status(command).state
+        except StageError as probe:
+            detail += f"; no status after it ({probe.detail}): stop it (zcam stage PROFILE stop)"
+            return StageTimeout(self.name, exc.command, exc.reply, detail)
+        if state not in (*_MOVING, "Hold"):
+            return StageTimeout(
+                self.name, exc.command, exc.reply, f"{detail}; the stage is {state}"
+            )
+        try:
+            self._write(FEED_HOLD, "!")
+            self._settle_hold()
+            where = f" at reading {self._reading(self._status('!')):.4f} mm"
+        except StageError as stop:
+            detail += f"; the stage was still moving ({state}) and stopping it failed: {stop}"
+            return StageTimeout(self.name, exc.command, exc.reply, detail)
+        finally:
+            self._dirty, self._last_position_mm = True, None
+        detail += f"; the stage was still moving ({state}): stopped it (feed hold){where}"
+        return StageTimeout(self.name, exc.command, exc.reply, detail)
 
     def _check_workspace(self, command: str, mpos_mm: float, machine: MachineMap) -> None:
         if machine.workspace_mm is None:
@@ -593,7 +721,9 @@ class GrblStageDriver:
                 "stage.home_position_mm and the controller's travel",
             )
 
-    def _settled_position(self, command: str, target_mm: float) -> float:
+    def _settled_position(self, command: str, target_mm: float) -> Reached:
+        """Where the move ended: Idle, at the read-back (within half the report's last digit,
+        which the base adds to the tolerance)."""
         status = self._status(command)
         readback_mm = self._reading(status)
         self._last_position_mm = readback_mm
@@ -601,23 +731,19 @@ class GrblStageDriver:
             raise StageRejected(
                 self.name, command, f"<{status.state}>", "motion did not end in Idle"
             )
-        report_mm = (0.0001 * MM_PER_INCH if status.inches else 0.001) / 2
-        tolerance_mm = self.settings.position_tolerance_mm + report_mm
-        if abs(readback_mm - target_mm) > tolerance_mm:
-            raise StageAlarm(
-                self.name,
-                command,
-                f"MPos {self._require_map().mpos_mm(readback_mm):.4f}",
-                f"read back {readback_mm:.4f} mm, commanded {target_mm:.4f} mm "
-                f"(tolerance {self.settings.position_tolerance_mm} mm)",
-            )
-        return readback_mm
+        return Reached(
+            readback_mm,
+            target_mm,
+            resolution_mm=(0.0001 * MM_PER_INCH if status.inches else GRBL_READBACK_MM) / 2,
+            command=command,
+            device_position=f"MPos {self._require_map().mpos_mm(readback_mm):.4f}",
+        )
 
     def quantize_mm(self, position_mm: float) -> float:
         """The reading a move to `position_mm` ends at: whole steps from home."""
         return self._require_map().quantize_mm(position_mm)
 
-    def position(self) -> float:
+    def _do_position(self) -> float:
         """The stage reading (mm): the controller's machine position plus the offset."""
         with self.transport.lock:
             self._ensure_identified("?")
@@ -630,35 +756,28 @@ class GrblStageDriver:
         with self.transport.lock:
             return self._status("?").state
 
-    def home(self) -> None:
-        """Run `$H` and wait for it (checked first: the cycle must not cross the soft limits);
-        clears a reset or alarm condition."""
-        self._refuse_while_stopping("$H")
-        with self.transport.lock:
-            self._prepare_for_line("$H")
-            s = self.controller_settings
-            negative = bool(int(s.get(23, 0)) & (1 << self.axis_index))
-            check_homing_move(self.name, "$H", self.settings, direction=-1 if negative else 1)
-            self._retry_transient("homing", self._home_once)
+    def _prepare_homing(self) -> int:
+        """A controller that cannot take `$H` now is reset or refused (`_prepare_for_line`);
+        it then homes the way its `$23` says."""
+        self._prepare_for_line("$H")
+        negative = bool(int(self.controller_settings.get(23, 0)) & (1 << self.axis_index))
+        return -1 if negative else 1
 
-    def _home_once(self) -> None:
+    def _do_home(self) -> Reached:
+        """Run `$H` and wait for it (transient faults retried); clears a reset or alarm."""
+        return self._retry_transient("homing", self._home_once)
+
+    def _home_once(self) -> Reached:
+        self._homed = False
         self._command("$H", self._homing_timeout_s())
         self._position_lost = False
         self.alarm_code = None
         self._alarm_lock = False
         self.found_state, self.state_note = "Idle", ""
-        machine = self._require_map()
         status = self._status("$H")
         reading_mm = self._reading(status)
-        if abs(reading_mm - machine.home_reading_mm) > self.settings.position_tolerance_mm:
-            raise StageAlarm(
-                self.name,
-                "$H",
-                status.fields.get("MPos", ""),
-                f"homing ended at reading {reading_mm:.4f} mm, not at home_position_mm "
-                f"{machine.home_reading_mm} mm: check $23, $27 and the firmware's homing options",
-            )
         self._last_position_mm = reading_mm
+        return Reached(reading_mm, command="$H", device_position=status.fields.get("MPos", ""))
 
     def unlock(self) -> None:
         """Send `$X` (the user's explicit decision): clear the alarm without homing. The
@@ -666,7 +785,7 @@ class GrblStageDriver:
         with self.transport.lock:
             self._prepare_for_line("$X")
             self._command("$X", self.settings.reply_timeout_s)
-            self._position_lost = False
+            self._unlock_unverified()
             self.alarm_code = None
             self._alarm_lock = False
             self._last_position_mm = None
@@ -694,17 +813,15 @@ class GrblStageDriver:
                 self.state_note = STATE_NOTES.get(status.state, "")
             return status.state
 
-    def stop(self) -> None:
+    def _do_stop(self) -> None:
         """Stop motion with deceleration, keeping the position, from any state: feed hold at
         once, wait for the hold to complete, then flush what remains (a soft reset once the
         machine is at rest, which raises no alarm; or `~` when the hold found it idle)."""
-        self._stop_requested.set()
         try:
             self._write(FEED_HOLD, "!")
             with self.transport.lock:
                 self._settle_hold()
         finally:
-            self._stop_requested.clear()
             self._last_position_mm = None
             self._dirty = True
 
@@ -761,55 +878,49 @@ class GrblStageDriver:
                 "reset (position not guaranteed): home again",
             )
 
-    def emergency_stop(self) -> None:
+    def _do_emergency_stop(self) -> None:
         """Soft reset at once: motion halts without deceleration; position must be re-homed."""
-        self._stop_requested.set()
         self._expect_reset = True  # before the byte: a reader holding the port may see the banner
-        try:
-            self._write(SOFT_RESET, "ctrl-x")
-            with self.transport.lock:
-                self._await_banner("ctrl-x")
-                self._position_lost = True
-                self._last_position_mm = None
-        finally:
-            self._stop_requested.clear()
+        self._write(SOFT_RESET, "ctrl-x")
+        with self.transport.lock:
+            self._await_banner("ctrl-x")
+            self._lose_position()
+            self._last_position_mm = None
 
     # helpers
 
-    def _refuse_while_stopping(self, command: str) -> None:
-        """A move or homing that starts while a stop (from another thread) is under way ends
-        at once, as it would have had it started a moment earlier: `stop` clears its flag only
-        once the hold is complete, so the flag is never cleared under a stop's feet and a
-        motion command never goes to a held controller to wait there for its timeout."""
-        if self._stop_requested.is_set():
-            self._dirty = True
-            raise StageError(self.name, command, detail="interrupted by stop()")
+    def _interrupted(self) -> None:
+        self._dirty = True  # a line may be pending: resynchronise before the next one
 
-    def _ready(self, command: str) -> MachineMap:
-        """Refuse (without sending) a move the controller's state does not allow."""
+    def _unhomed_error(self, command: str) -> StageError:
+        """Why a move is refused, without sending it: a reset that lost the position, an
+        alarm, or no homing cycle that this connection saw since the controller's last reset."""
         if self._position_lost:
-            raise StageDisconnected(
+            return StageDisconnected(
                 self.name,
                 command,
                 detail="controller reset and lost its position; home() or unlock() first",
             )
-        if self.alarm_code is not None or self._alarm_lock:
+        if self._locked():
             meaning = (
                 alarm_message(self.alarm_code)
                 if self.alarm_code is not None
                 else "locked since before this connection"
             )
             code = f"ALARM:{self.alarm_code}" if self.alarm_code is not None else "Alarm"
-            raise StageAlarm(
+            return StageAlarm(
                 self.name,
                 command,
                 code,
                 f"controller in alarm ({meaning}); home() or unlock() first",
             )
-        self._ensure_identified(command)
-        if self.found_state == "Check":
-            raise StageRejected(self.name, command, "<Check>", STATE_NOTES["Check"])
-        return self._require_map()
+        return StageNotHomed(
+            self.name,
+            command,
+            detail="not homed: this connection has seen no homing cycle since the "
+            "controller's last reset (MPos restarts at 0 wherever the carriage is); home() "
+            "first, or unlock() to move unverified",
+        )
 
     def _ensure_identified(self, command: str) -> None:
         """Identify a controller that was busy on connect, once it is idle (or refuse)."""
@@ -871,15 +982,22 @@ class GrblStageDriver:
         return self._require_map().reading_mm(self._machine_position(status))
 
     def _machine_position(self, status: StatusReport) -> float:
-        if status.wco_mm is not None:
-            self._wco_mm = status.wco_mm
+        self._note_report(status)
         if status.mpos_mm is not None:
             return status.mpos_mm[self.axis_index]
         if status.wpos_mm is not None and self._wco_mm is not None:
             return status.wpos_mm[self.axis_index] + self._wco_mm[self.axis_index]
-        raise StageRejected(
-            self.name, "?", "", "status reports WPos without a WCO yet; set $10=1 to report MPos"
-        )
+        raise StageRejected(self.name, "?", "", "status reports WPos without a WCO yet")
+
+    def _note_report(self, status: StatusReport) -> None:
+        """Keep the work offset (`WCO:`) and the overrides (`Ov:`) a report carries."""
+        if status.wco_mm is not None:
+            self._wco_mm = status.wco_mm
+        if (text := status.fields.get("Ov")) is not None:
+            try:
+                self.overrides = tuple(int(value) for value in text.split(","))
+            except ValueError:
+                log.debug("%s: unreadable overrides %r", self.name, text)
 
     def _write(self, data: bytes, command: str) -> None:
         try:
@@ -902,9 +1020,13 @@ class GrblStageDriver:
             except GrblReplyError:
                 continue
             if reply.kind is ReplyKind.BANNER:
-                self._on_banner(command, reply)
+                self._on_banner(command, reply, pending=False)
+            elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
+                self._on_unlock_message(command, reply, pending=False)
             elif reply.kind is ReplyKind.ALARM:
                 self._note_alarm(reply)
+            elif reply.status is not None:
+                self._note_report(reply.status)
         if dropped:
             log.debug("%s: dropped stale input %r", self.name, dropped)
 
@@ -914,9 +1036,8 @@ class GrblStageDriver:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
-            if self._stop_requested.is_set() and command not in _STOP_COMMANDS:
-                self._dirty = True
-                raise StageError(self.name, command, detail="interrupted by stop()")
+            if command not in _UNINTERRUPTED:
+                self._check_stop(command)
             try:
                 line = self.transport.read_line(min(remaining, _READ_SLICE_S))
             except TransportClosed as exc:
@@ -929,22 +1050,58 @@ class GrblStageDriver:
                 self._dirty = True
                 raise _garbled(self.name, command, line, f"malformed reply ({exc})") from exc
             if reply.kind is ReplyKind.BANNER:
-                self._on_banner(command, reply)
+                self._on_banner(command, reply, pending=command not in _QUERIES)
+            elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
+                self._on_unlock_message(command, reply, pending=command not in _QUERIES)
+            elif reply.kind is not ReplyKind.MESSAGE:
+                self._after_banner = False
             return reply
 
-    def _on_banner(self, command: str, reply: GrblReply) -> None:
+    def _on_banner(self, command: str, reply: GrblReply, pending: bool) -> None:
+        """The banner ends every reset: expected after the driver's own (or on connect), else
+        the controller reset by itself (power, DTR, another program) and lost its position."""
         self._banner = reply.line
         if self._expect_reset or command == "probe":
             self._expect_reset = False
+            self._after_banner = True
             return
-        self._position_lost = True
-        self._dirty = True
-        self._last_position_mm = None
+        self._reset_seen(command, reply, pending, "banner")
+
+    def _on_unlock_message(self, command: str, reply: GrblReply, pending: bool) -> None:
+        """`[MSG:'$H'|'$X' to unlock]` follows the banner of a reset into the alarm lock; one
+        that follows no banner shows a reset whose banner was lost."""
+        self._alarm_lock = True
+        if self._after_banner or command == "probe":
+            self._after_banner = False
+            return
+        self._reset_seen(command, reply, pending, "its alarm-lock message")
+
+    def _reset_seen(self, command: str, reply: GrblReply, pending: bool, sign: str) -> None:
+        """A reset that the driver did not cause: the position is lost. When a line of the
+        driver's is pending, the reset controller may have taken it as a motion from its new
+        zero, so it is soft-reset at once; a status query or a stop just notes it."""
+        self._lose_position()
+        self._dirty, self._last_position_mm, self._wco_mm = True, None, None
+        self._overrides_reset = False
+        self._after_banner = reply.kind is ReplyKind.BANNER  # its alarm-lock message may follow
+        log.warning("%s: controller reset mid-session (%s): position lost", self.name, sign)
+        if not pending:
+            if command in _QUERIES:
+                return
+            raise StageDisconnected(
+                self.name,
+                command,
+                reply.line,
+                f"controller reset mid-session ({sign}); position lost: home() or unlock() first",
+            )
+        self._soft_reset(command)
         raise StageDisconnected(
             self.name,
             command,
             reply.line,
-            "controller reset mid-session (banner); position lost: home() or unlock() first",
+            f"controller reset mid-session ({sign}) while {command!r} was pending; position "
+            "lost, and the controller was reset again at once in case it had taken that line "
+            "as a motion: home() or unlock() first",
         )
 
     def _command(self, line: str, timeout_s: float) -> list[GrblReply]:
@@ -1023,11 +1180,17 @@ class GrblStageDriver:
                 return
 
     def _note_alarm(self, reply: GrblReply) -> None:
-        self.alarm_code = reply.code
+        self._record_alarm(reply.code)
         self._dirty = True
         self._last_position_mm = None
         if reply.code in _RESETTING_ALARMS:
             self._expect_reset = True
+
+    def _record_alarm(self, code: int | None) -> None:
+        """An alarm locks moves; all but a soft-limit or probe alarm also lose the homing."""
+        self.alarm_code = code
+        if code not in _LOSSLESS_ALARMS:
+            self._homed = self._unverified = False
 
     def _check_alarm(self, command: str, reply: GrblReply) -> None:
         if reply.kind is ReplyKind.ALARM:
@@ -1037,7 +1200,21 @@ class GrblStageDriver:
             )
 
     def _status(self, command: str) -> StatusReport:
-        """Ask `?` and return the status report (other lines in between are tolerated)."""
+        """Ask `?` and return the status report (other lines in between are tolerated); with
+        WPos reports (`$10=0`), ask again until one has brought the WCO."""
+        for _ in range(_WCO_REPORTS):
+            status = self._one_status(command)
+            self._note_report(status)
+            if status.mpos_mm is not None or self._wco_mm is not None:
+                return status
+        raise StageRejected(
+            self.name,
+            f"{command} (?)",
+            "",
+            f"status reports WPos ($10=0) and no WCO in {_WCO_REPORTS} reports",
+        )
+
+    def _one_status(self, command: str) -> StatusReport:
         self._drain(command)
         self._write(STATUS_QUERY, command)
         deadline = time.monotonic() + self.settings.reply_timeout_s
@@ -1066,11 +1243,25 @@ class GrblStageDriver:
                 self._expect_reset = False
                 raise StageTimeout(self.name, command, detail="no banner after soft reset")
             if reply.kind is ReplyKind.ALARM:
-                self.alarm_code = reply.code
+                self._record_alarm(reply.code)
                 self._alarm_lock = True
-            elif reply.kind is ReplyKind.MESSAGE and "unlock" in reply.value:
+            elif reply.kind is ReplyKind.MESSAGE and _UNLOCK_MESSAGE in reply.value:
                 self._alarm_lock = True
-        self._dirty = True
+        self._dirty, self._wco_mm = True, None
+
+
+def _homing_mismatch(profile: GrblSettings) -> str:
+    if profile.homes:
+        return (
+            'stage.homing = "cycle" (the profile homes the stage), but the controller has $22=0: '
+            "homing is disabled, $H cannot run and the position after every reset is wherever "
+            'the carriage was; enable it on the controller ($22=1), or set stage.homing = "none" '
+            "if the rig has no homing switch"
+        )
+    return (
+        'stage.homing = "none", but the controller has $22=1 (homing enabled: it locks in alarm '
+        'after every reset); set $22=0 on it, or stage.homing = "cycle" to home it'
+    )
 
 
 def _describe_setting(number: int, axis: int) -> str:

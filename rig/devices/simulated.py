@@ -10,9 +10,10 @@ the profile, so plan estimates and driver timeouts describe the same machine. `t
 factory are the only places where `rig` reaches `sim`.
 
 The sensor must never reach the mask, and the simulator can tell: when a simulated stage closes,
-`record_true_gap` takes the range its true carriage covered and the smallest true gap over it,
-and appends that as one JSON line to the file named by `$ZCAM_SIM_TRUE_GAP_LOG` (if set); the
-test suite sets it for every test and fails any test whose true gap went ≤ 0.
+`record_true_gap` (rig.devices.factory, beside the emulated stage) takes the range its true
+carriage covered and the smallest true gap over it, and appends that as one JSON line to the
+file named by `$ZCAM_SIM_TRUE_GAP_LOG` (if set); the test suite sets it for every test and fails
+any test whose true gap went ≤ 0.
 """
 
 from __future__ import annotations
@@ -20,50 +21,29 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import json
-import os
-import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from zcam.config.errors import InputError
 from zcam.config.profile import Profile
 from zcam.config.sim import SimSettings
-from zcam.rig.devices.factory import EmulatedStage, OpenedStage, open_stage, stage_driver
+from zcam.rig.devices.camera import CameraBase, FrameFormat, Grab
+from zcam.rig.devices.factory import (
+    EmulatedStage,
+    OpenedStage,
+    open_stage,
+    record_true_gap,
+    stage_driver,
+)
+from zcam.rig.devices.stage import EmulatedController
 from zcam.rig.errors import CameraTimeout
 from zcam.sim.faults import Faults
-from zcam.sim.grbl import GrblEmulator
 from zcam.sim.truth import Truth, truth_from_settings
-from zcam.sim.zaber import ZaberEmulator
 
 if TYPE_CHECKING:
     from zcam.sim.camera import VirtualCamera
-
-TRUE_GAP_LOG_ENV = "ZCAM_SIM_TRUE_GAP_LOG"
-
-
-def record_true_gap(
-    stage: str, span_mm: tuple[float, float], true_gap_mm: Callable[[float], float]
-) -> float:
-    """The smallest true gap (mm) over the carriage span of a simulated stage (the gap is linear
-    in the carriage, so it is at one end), logged to `$ZCAM_SIM_TRUE_GAP_LOG` when set; a gap
-    ≤ 0 (the sensor at or past the mask) also warns."""
-    min_gap_mm = min(true_gap_mm(span_mm[0]), true_gap_mm(span_mm[1]))
-    if path := os.environ.get(TRUE_GAP_LOG_ENV):
-        record = {"stage": stage, "carriage_span_mm": list(span_mm), "min_true_gap_mm": min_gap_mm}
-        with open(path, "a", encoding="utf-8") as log_file:
-            log_file.write(json.dumps(record) + "\n")
-    if not min_gap_mm > 0:
-        warnings.warn(
-            f"{stage}: the simulated sensor reached a true gap of {min_gap_mm:.4f} mm (at or "
-            "past the mask)",
-            stacklevel=2,
-        )
-    return min_gap_mm
 
 
 def _frame_timeout() -> type[Exception]:
@@ -73,51 +53,53 @@ def _frame_timeout() -> type[Exception]:
     return FrameTimeout
 
 
-class SimulatedCamera:
-    """The virtual camera as a rig camera: its frame timeouts become `CameraTimeout`."""
+class SimulatedCamera(CameraBase):
+    """The virtual camera as a rig camera (a `CameraBase`): its frame timeouts become
+    `CameraTimeout`, its frame counter is the device's frame number (a stale frame repeats it),
+    and it averages by itself (its faults count captures, not frames)."""
 
-    def __init__(self, camera: VirtualCamera) -> None:
+    averages_itself = True
+
+    def __init__(self, camera: VirtualCamera, frame_timeout_s: float) -> None:
+        super().__init__(camera.name, frame_timeout_s)
         self.virtual = camera
-        self.name = camera.name
 
     @property
-    def shape(self) -> tuple[int, int]:
-        return self.virtual.shape
+    def live(self) -> bool:
+        return self.virtual.live
 
-    @property
-    def dtype(self) -> np.dtype:
-        return self.virtual.dtype
-
-    @property
-    def frame_counter(self) -> int:
-        return self.virtual.frame_counter
-
-    def open(self) -> None:
+    def _do_open(self) -> FrameFormat:
         self.virtual.open()
+        self._exposure_s = self.virtual.exposure()
+        self._gain = self.virtual.gain()
+        bit_depth = self.virtual.sensor_model.bit_depth
+        return FrameFormat(self.virtual.shape, self.virtual.dtype, bit_depth)
 
-    def close(self) -> None:
+    def _do_close(self) -> None:
         self.virtual.close()
 
-    def set_exposure(self, exposure_s: float) -> float:
+    def _do_set_exposure(self, exposure_s: float) -> float:
         return self.virtual.set_exposure(exposure_s)
 
-    def exposure(self) -> float:
-        return self.virtual.exposure()
-
-    def set_gain(self, gain: float) -> float:
+    def _do_set_gain(self, gain: float) -> float:
         return self.virtual.set_gain(gain)
 
-    def gain(self) -> float:
-        return self.virtual.gain()
-
-    def capture(self, n_average: int = 1, raw: bool = False) -> np.ndarray:
+    def _capture(self, n_average: int, raw: bool) -> Grab:
         try:
-            return self.virtual.capture(n_average, raw)
+            frame = self.virtual.capture(n_average, raw)
         except _frame_timeout() as exc:
             raise CameraTimeout(self.name, "capture", detail=str(exc)) from exc
+        return Grab(frame, self.virtual.frame_counter)
 
-    def discard(self, n_frames: int) -> None:
+    def _do_grab(self, timeout_s: float) -> Grab:
+        return self._capture(1, raw=True)
+
+    def _do_average(self, n_average: int, timeout_s: float) -> Grab:
+        return self._capture(n_average, raw=False)
+
+    def _do_discard(self, n_frames: int, timeout_s: float) -> None:
         self.virtual.discard(n_frames)
+        self._count_frames(n_frames)
 
     def set_shutter(self, closed: bool) -> None:
         self.virtual.set_shutter(closed)
@@ -169,7 +151,9 @@ def camera_at_reading(
     truth = dataclasses.replace(profile_truth(profile), steps_error_rel=0.0, backlash_mm=0.0)
     from zcam.sim.camera import VirtualCamera
 
-    camera = SimulatedCamera(VirtualCamera(profile, reading_mm, truth))
+    camera = SimulatedCamera(
+        VirtualCamera(profile, reading_mm, truth), profile.camera.frame_timeout_s
+    )
     return camera, functools.partial(write_truth, truth)
 
 
@@ -177,7 +161,7 @@ def camera_at_reading(
 def open_sim_rig(
     profile: Profile,
     faults: Faults | None = None,
-    emulator: GrblEmulator | ZaberEmulator | None = None,
+    emulator: EmulatedController | None = None,
 ) -> Iterator[SimRig]:
     """The profile's simulated rig, stage not yet connected; closed (and stopped) on exit.
 
@@ -191,15 +175,18 @@ def open_sim_rig(
         emulated = open_stage(profile, faults=faults, truth=truth)
         if not isinstance(emulated, EmulatedStage):
             raise InputError(
-                f"stage.port: the simulated rig needs port = 'sim', got {profile.stage.port!r}"
+                f"stage.port: the simulated rig needs port = 'sim', got the stage of "
+                f"{profile.stage.device_label}"
             )
         stage, carriage_mm = emulated, emulated.carriage_mm
     else:
-        stage = stage_driver(profile.stage, port=emulator.port)
+        stage = stage_driver(profile.stage, port=emulator.port, geometry=profile.geometry)
         carriage_mm = emulator.carriage_mm
     from zcam.sim.camera import VirtualCamera
 
-    camera = SimulatedCamera(VirtualCamera(profile, carriage_mm, truth))
+    camera = SimulatedCamera(
+        VirtualCamera(profile, carriage_mm, truth), profile.camera.frame_timeout_s
+    )
     try:
         yield SimRig(stage, camera, truth)
     finally:

@@ -15,6 +15,7 @@ complete, after every source file has been hashed again and found unchanged.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import shutil
@@ -26,13 +27,17 @@ from typing import Any
 import numpy as np
 import tifffile
 
+from zcam.config.arguments import Arguments, PathArgument
+from zcam.config.base import Bool, Finite, Text
 from zcam.config.errors import InputError
+from zcam.config.names import option, setting
 from zcam.config.profile import Profile, load_profile, resolve_profile_path, validate_profile
 from zcam.recon.masks import DEFAULT_PITCH_MM, mask_from_settings, read_mask_image
 from zcam.rig.plan import CheckedPlan, expand_plan
 from zcam.rig.storage import importers
 from zcam.rig.storage.importers import SourceFormat, SourceStack
 from zcam.rig.storage.limits import check_claim
+from zcam.rig.storage.outputs import check_writable
 from zcam.rig.storage.runs import Run, RunWriter, now_iso, open_run
 
 DEFAULT_PROFILE = "sim"
@@ -54,20 +59,53 @@ class Orientation:
     flip_y: bool = False
     transpose: bool = False
 
-    def apply(self, frames: np.ndarray) -> np.ndarray:
-        """Frames (N, H, W) reoriented, C-contiguous."""
+    def frame(self, frame: np.ndarray) -> np.ndarray:
+        """One frame (H, W) reoriented: a view (the writer stores it C-contiguous)."""
         if self.transpose:
-            frames = frames.transpose(0, 2, 1)
+            frame = frame.T
         if self.flip_x:
-            frames = frames[:, :, ::-1]
+            frame = frame[:, ::-1]
         if self.flip_y:
-            frames = frames[:, ::-1, :]
-        return np.ascontiguousarray(frames)
+            frame = frame[::-1, :]
+        return frame
+
+    def frame_shape(self, shape: tuple[int, ...]) -> tuple[int, int]:
+        """The (H, W) of a reoriented frame of source (N, H, W) `shape`."""
+        rows, columns = shape[1], shape[2]
+        return (columns, rows) if self.transpose else (rows, columns)
+
+
+class ResolvedFrames:
+    """The source's frames in ascending gap and reoriented, produced one at a time as they are
+    indexed: the import never holds the reordered stack (nor, for an `.npz`, the source's)."""
+
+    ndim = 3
+
+    def __init__(
+        self,
+        frames: np.ndarray | importers.StoredFrames,
+        order: np.ndarray,
+        orientation: Orientation,
+    ) -> None:
+        self._frames, self._order, self._orientation = frames, order, orientation
+        self.dtype = np.dtype(frames.dtype)
+        rows, columns = orientation.frame_shape(tuple(frames.shape))
+        self.shape: tuple[int, int, int] = (len(order), rows, columns)
+        self.size = math.prod(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        return self._orientation.frame(self._frames[int(self._order[k])])
+
+    def max(self) -> Any:
+        return self._frames.max()
 
 
 @dataclass(frozen=True)
 class ImportRequest:
-    """Everything `zcam import` was asked to do; `profile_dir` is set when --profile was given."""
+    """Everything `zcam import` was asked to do; `profile_dir` is set when a profile was given."""
 
     source: Path
     out: Path
@@ -79,13 +117,14 @@ class ImportRequest:
     mask_name: str | None = None
     mask_cells_file: Path | None = None
     mask_pitch_mm: float | None = None
+    useq_file: Path | None = None
 
 
 @dataclass(frozen=True)
 class ResolvedStack:
     """Frames in ascending gap with one gap, stage reading and exposure each."""
 
-    frames: np.ndarray
+    frames: ResolvedFrames
     gaps_mm: np.ndarray
     stage_mm: np.ndarray
     exposure_s: np.ndarray
@@ -102,21 +141,36 @@ def validate_request(request: ImportRequest) -> None:
     """Refuse options that cannot work, before anything is read."""
     out = request.out
     if out.exists():
-        raise InputError(f"--out {out}: already exists; choose a new folder")
+        raise InputError(f"{option('out')} {out}: already exists; choose a new folder")
     if not out.absolute().parent.is_dir():
-        raise InputError(f"--out {out}: the folder {out.absolute().parent} does not exist")
-    _finite_positive(request.pixel_pitch_mm, "--pixel-pitch-mm")
-    _finite_positive(request.mask_pitch_mm, "--mask-pitch-mm")
+        raise InputError(
+            f"{option('out')} {out}: the folder {out.absolute().parent} does not exist"
+        )
+    check_writable(out.absolute().parent, f"{option('out')} {out}")
+    _finite_positive(request.pixel_pitch_mm, option("pixel_pitch_mm"))
+    _finite_positive(request.mask_pitch_mm, option("mask_pitch_mm"))
     if request.mask_cells_file is not None and request.mask_pitch_mm is None:
-        raise InputError("--mask-cells: expected --mask-pitch-mm P (the cell pitch in mm) with it")
+        raise InputError(
+            f"{option('mask_cells_file')}: expected {setting('mask_pitch_mm', 'P')} (the cell "
+            "pitch in mm) with it"
+        )
     if request.mask_pitch_mm is not None and not (request.mask_name or request.mask_cells_file):
-        raise InputError("--mask-pitch-mm: expected --mask NAME or --mask-cells FILE with it")
-    for option, path in (
-        ("--gaps-mm", request.gaps_file),
-        ("--mask-cells", request.mask_cells_file),
+        raise InputError(
+            f"{option('mask_pitch_mm')}: expected {setting('mask', 'NAME')} or "
+            f"{setting('mask_cells_file', 'FILE')} with it"
+        )
+    if request.useq_file is not None and request.gaps_file is not None:
+        raise InputError(
+            f"{option('useq_file')}: give either {option('useq_file')} or "
+            f"{option('gaps_mm_file')}, not both"
+        )
+    for name, path in (
+        ("gaps_mm_file", request.gaps_file),
+        ("mask_cells_file", request.mask_cells_file),
+        ("useq_file", request.useq_file),
     ):
         if path is not None and not path.is_file():
-            raise InputError(f"{option} {path}: no such file")
+            raise InputError(f"{option(name)} {path}: no such file")
 
 
 def check_gaps(gaps_mm: np.ndarray, n_frames: int, origin: str) -> None:
@@ -143,7 +197,10 @@ def _gaps_and_stage(
 ) -> tuple[np.ndarray, np.ndarray, str]:
     geometry = request.profile.geometry
     if request.gaps_file is not None and stack.format is not SourceFormat.FOLDER:
-        gaps, origin = importers.read_gaps_csv(request.gaps_file), f"--gaps-mm {request.gaps_file}"
+        gaps, origin = (
+            importers.read_gaps_csv(request.gaps_file),
+            f"{option('gaps_mm_file')} {request.gaps_file}",
+        )
     elif stack.gaps_mm is not None:
         key = "npz key 'gaps_mm'" if stack.format is SourceFormat.NPZ else "gaps"
         gaps, origin = stack.gaps_mm, f"{request.source}: {key}"
@@ -152,12 +209,13 @@ def _gaps_and_stage(
             return gaps, stack.stage_mm, origin
     elif stack.stage_mm is not None:
         gaps = np.asarray([geometry.gap_mm(float(s)) for s in stack.stage_mm])
-        check_gaps(gaps, len(stack.frames), f"{request.source}: PositionZ through the geometry")
-        return gaps, stack.stage_mm, "PositionZ through the profile geometry"
+        where = f"{option('useq_file')} {request.useq_file}" if request.useq_file else "PositionZ"
+        check_gaps(gaps, len(stack.frames), f"{request.source}: {where} through the geometry")
+        return gaps, stack.stage_mm, f"{where} through the profile geometry"
     else:
         raise InputError(
             f"{request.source}: no gaps in the source (no PositionZ on every plane); "
-            "give --gaps-mm FILE"
+            f"give {setting('gaps_mm_file', 'FILE')}"
         )
     check_gaps(gaps, len(stack.frames), origin)
     return gaps, np.asarray([geometry.stage_mm(float(g)) for g in gaps]), origin
@@ -171,13 +229,17 @@ def check_complete(stack: SourceStack, request: ImportRequest) -> None:
     missing = []
     if request.gaps_file is None and stack.gaps_mm is None and stack.stage_mm is None:
         missing.append(
-            "gaps (no npz key 'gaps_mm'): add it or give --gaps-mm FILE"
+            f"gaps (no npz key 'gaps_mm'): add it or give {setting('gaps_mm_file', 'FILE')}"
             if npz
-            else "gaps (no PositionZ on every plane): give --gaps-mm FILE"
+            else f"gaps (no PositionZ on every plane): give {setting('gaps_mm_file', 'FILE')}, "
+            f"or {setting('useq_file', 'FILE')} (the MDASequence that took it)"
         )
     if request.pixel_pitch_mm is None and stack.pixel_pitch_mm is None and not explicit_profile:
         where = "no npz key 'pixel_pitch_mm'" if npz else "none in the source"
-        missing.append(f"a pixel pitch ({where}): give --pixel-pitch-mm P or a --profile")
+        missing.append(
+            f"a pixel pitch ({where}): give {setting('pixel_pitch_mm', 'P')} or a "
+            f"{option('profile')}"
+        )
     explicit_mask = request.mask_name is not None or request.mask_cells_file is not None
     if not explicit_mask and stack.mask_cells is not None and stack.mask_pitch_mm is None:
         missing.append(
@@ -188,8 +250,9 @@ def check_complete(stack: SourceStack, request: ImportRequest) -> None:
     elif not (explicit_mask or stack.mask_cells is not None or explicit_profile):
         where = "no npz key 'mask_cells'" if npz else "none in the source"
         missing.append(
-            f"a mask ({where}): give --mask NAME, --mask-cells FILE --mask-pitch-mm P, "
-            "or a --profile"
+            f"a mask ({where}): give {setting('mask', 'NAME')}, "
+            f"{setting('mask_cells_file', 'FILE')} {setting('mask_pitch_mm', 'P')}, "
+            f"or a {option('profile')}"
         )
     if missing:
         keys = f" (npz keys: {', '.join(stack.metadata.get('keys', []))})" if npz else ""
@@ -208,7 +271,7 @@ def resolve_stack(stack: SourceStack, request: ImportRequest) -> ResolvedStack:
     if gaps.size > 1 and gaps[1] < gaps[0]:
         order = order[::-1]
     return ResolvedStack(
-        request.orientation.apply(stack.frames[order]),
+        ResolvedFrames(stack.frames, order, request.orientation),
         gaps[order],
         stage[order],
         exposure[order],
@@ -220,13 +283,14 @@ def resolve_stack(stack: SourceStack, request: ImportRequest) -> ResolvedStack:
 def resolve_pixel_pitch(stack: SourceStack, request: ImportRequest) -> tuple[float, str]:
     """The pixel pitch (mm) and where it came from."""
     if request.pixel_pitch_mm is not None:
-        return request.pixel_pitch_mm, "--pixel-pitch-mm"
+        return request.pixel_pitch_mm, option("pixel_pitch_mm")
     if stack.pixel_pitch_mm is not None:
         return stack.pixel_pitch_mm, f"{request.source}"
     if request.profile_dir is not None:
-        return request.profile.sensor.pixel_pitch_mm, "--profile"
+        return request.profile.frame_pixel_pitch_mm, option("profile")
     raise InputError(
-        f"{request.source}: no pixel pitch in the source; give --pixel-pitch-mm P or a --profile"
+        f"{request.source}: no pixel pitch in the source; give "
+        f"{setting('pixel_pitch_mm', 'P')} or a {option('profile')}"
     )
 
 
@@ -235,7 +299,7 @@ def mask_settings_from_name(name: str, pitch_mm: float | None) -> dict[str, Any]
     base, _, variant = name.partition(":")
     if base.startswith("mseq-2-") and base.removeprefix("mseq-2-").isdigit():
         if variant not in ("", "signed"):
-            raise InputError(f"--mask {name}: the only variant is ':signed'")
+            raise InputError(f"{option('mask')} {name}: the only variant is ':signed'")
         return {
             "kind": "mseq",
             "order": int(base.removeprefix("mseq-2-")),
@@ -244,7 +308,8 @@ def mask_settings_from_name(name: str, pitch_mm: float | None) -> dict[str, Any]
         }
     if base not in NAMED_MASK_KINDS or variant:
         raise InputError(
-            f"--mask {name}: expected one of {', '.join(NAMED_MASK_KINDS)}, mseq-2-N, mseq-2-N:signed"
+            f"{option('mask')} {name}: expected one of {', '.join(NAMED_MASK_KINDS)}, mseq-2-N, "
+            "mseq-2-N:signed"
         )
     kind = NAMED_MASK_KINDS[base]
     return {"kind": kind, "pitch_mm": pitch_mm or DEFAULT_PITCH_MM[kind]}
@@ -252,7 +317,7 @@ def mask_settings_from_name(name: str, pitch_mm: float | None) -> dict[str, Any]
 
 def read_mask_cells(path: Path) -> np.ndarray:
     """Transmission cells from .npy, .png or .tif(f): values divided by their maximum."""
-    where = f"--mask-cells {path}"
+    where = f"{option('mask_cells_file')} {path}"
     if path.suffix.lower() != ".npy":
         if path.suffix.lower() not in importers.FRAME_SUFFIXES:
             raise InputError(f"{where}: expected a .npy, .png, .tif or .tiff file")
@@ -267,8 +332,10 @@ def read_mask_cells(path: Path) -> np.ndarray:
     try:
         cells = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as exc:
-        raise InputError(f"--mask-cells {path}: cannot read as .npy ({exc})") from None
-    return normalized_cells(cells, f"--mask-cells {path}")
+        raise InputError(
+            f"{option('mask_cells_file')} {path}: cannot read as .npy ({exc})"
+        ) from None
+    return normalized_cells(cells, f"{option('mask_cells_file')} {path}")
 
 
 def normalized_cells(cells: np.ndarray, where: str) -> np.ndarray:
@@ -287,10 +354,18 @@ def resolve_mask(
 ) -> tuple[dict[str, Any], np.ndarray | None, str]:
     """Mask settings for the run's profile, cells to copy into the run (or None), the origin."""
     if request.mask_name is not None:
-        return mask_settings_from_name(request.mask_name, request.mask_pitch_mm), None, "--mask"
+        return (
+            mask_settings_from_name(request.mask_name, request.mask_pitch_mm),
+            None,
+            option("mask"),
+        )
     if request.mask_cells_file is not None:
         cells = read_mask_cells(request.mask_cells_file)
-        return _file_mask(request.mask_pitch_mm), cells, f"--mask-cells {request.mask_cells_file}"
+        return (
+            _file_mask(request.mask_pitch_mm),
+            cells,
+            f"{option('mask_cells_file')} {request.mask_cells_file}",
+        )
     if stack.mask_cells is not None:
         if stack.mask_pitch_mm is None:
             raise InputError(f"{request.source}: has mask_cells but no mask_pitch_mm")
@@ -298,7 +373,8 @@ def resolve_mask(
         return _file_mask(stack.mask_pitch_mm), cells, f"{request.source}: mask_cells"
     if request.profile_dir is None:
         raise InputError(
-            f"{request.source}: no mask; give --mask NAME, --mask-cells FILE or a --profile"
+            f"{request.source}: no mask; give {setting('mask', 'NAME')}, "
+            f"{setting('mask_cells_file', 'FILE')} or a {option('profile')}"
         )
     mask = request.profile.mask
     if mask.kind == "file":
@@ -311,7 +387,7 @@ def _file_mask(pitch_mm: float | None) -> dict[str, Any]:
     return {"kind": "file", "pitch_mm": pitch_mm, "path": MASK_FILE_NAME}
 
 
-def bit_depth(frames: np.ndarray, profile_bits: int) -> int:
+def bit_depth(frames: ResolvedFrames, profile_bits: int) -> int:
     """Bit depth of integer frames: 8 for 8-bit, else the profile's if the data fit it, else 16."""
     if frames.dtype.itemsize == 1:
         return 8
@@ -330,7 +406,7 @@ def imported_profile(
     data["sim"] = None
     data["mask"] = mask
     data["sensor"].update(
-        pixel_pitch_mm=pitch_mm,
+        pixel_pitch_mm=pitch_mm / request.profile.camera.frame_binning(),
         shape=list(frames.shape[1:]),
         bit_depth=bit_depth(frames, request.profile.sensor.bit_depth),
     )
@@ -355,7 +431,9 @@ def write_run(
     events = expand_plan(profile.plan, profile.geometry)
     plan = CheckedPlan(events, profile.stage.soft_limits_mm)
     frames = resolved.frames
-    writer = RunWriter.create(path, profile, plan, tuple(frames.shape[1:]), frames.dtype)
+    dtype = importers.frame_dtype(frames.dtype, str(imported["source"]))
+    _, rows, columns = frames.shape
+    writer = RunWriter.create(path, profile, plan, (rows, columns), dtype)
     try:
         if cells is not None:
             tifffile.imwrite(path / MASK_FILE_NAME, cells.astype(np.float32))
@@ -379,6 +457,20 @@ def write_run(
         writer.close()
 
 
+def with_useq_positions(stack: SourceStack, request: ImportRequest) -> SourceStack:
+    """The stack with the z positions (and exposures) of `--useq`'s MDASequence, which take
+    the place of the source's own gaps and positions."""
+    if request.useq_file is None:
+        return stack
+    stage_mm, exposure_s = importers.read_useq_positions(request.useq_file, len(stack.frames))
+    return dataclasses.replace(
+        stack,
+        gaps_mm=None,
+        stage_mm=stage_mm,
+        exposure_s=exposure_s if exposure_s is not None else stack.exposure_s,
+    )
+
+
 def import_request(request: ImportRequest) -> None:
     """Import as `request` says (see the module docstring)."""
     validate_request(request)
@@ -387,8 +479,10 @@ def import_request(request: ImportRequest) -> None:
     paths = importers.source_files(request.source, fmt, mapping)
     if request.gaps_file is not None and fmt is not SourceFormat.FOLDER:
         paths.append(request.gaps_file)
+    if request.useq_file is not None:
+        paths.append(request.useq_file)
     before = importers.fingerprint(paths)
-    stack = importers.read_source(request.source, fmt, mapping)
+    stack = with_useq_positions(importers.read_source(request.source, fmt, mapping), request)
     check_complete(stack, request)
     resolved = resolve_stack(stack, request)
     pitch_mm, pitch_from = resolve_pixel_pitch(stack, request)
@@ -415,7 +509,9 @@ def import_request(request: ImportRequest) -> None:
         if changes:
             raise InputError(f"{changes[0]} while it was being imported; import it again")
         if out.exists():
-            raise InputError(f"--out {out}: appeared while importing; choose a new folder")
+            raise InputError(
+                f"{option('out')} {out}: appeared while importing; choose a new folder"
+            )
         os.rename(staging / out.name, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -434,9 +530,26 @@ def import_summary(run: Run) -> dict[str, Any]:
         "frame_shape": list(frames.shape[1:]),
         "dtype": np.dtype(frames.dtype).str,
         "gap_range_mm": [float(run.gaps_mm[0]), float(run.gaps_mm[-1])],
-        "pixel_pitch_mm": run.profile.sensor.pixel_pitch_mm,
+        "pixel_pitch_mm": run.profile.frame_pixel_pitch_mm,
         "mask": run.profile.mask.model_dump(mode="json"),
     }
+
+
+class ImportArguments(Arguments):
+    """The arguments of `import_stack` by type; their values are checked by `validate_request`."""
+
+    source: PathArgument
+    out: PathArgument
+    profile: PathArgument | None = None
+    gaps_mm_file: PathArgument | None = None
+    pixel_pitch_mm: Finite | None = None
+    flip_x: Bool = False
+    flip_y: Bool = False
+    transpose: Bool = False
+    mask: Text | None = None
+    mask_cells_file: PathArgument | None = None
+    mask_pitch_mm: Finite | None = None
+    useq_file: PathArgument | None = None
 
 
 def import_stack(
@@ -452,6 +565,7 @@ def import_stack(
     mask: str | None = None,
     mask_cells_file: str | Path | None = None,
     mask_pitch_mm: float | None = None,
+    useq_file: str | Path | None = None,
 ) -> Run:
     """Import a z-stack taken with other software into the new run folder `out`.
 
@@ -479,24 +593,42 @@ def import_stack(
         The mask's cells (.npy, .png, .tif); needs `mask_pitch_mm`.
     mask_pitch_mm
         The cell pitch of `mask` or `mask_cells_file`.
+    useq_file
+        The useq-schema MDASequence (JSON) that took the stack, for its z positions: a
+        pymmcore-plus MDA's OME-TIFF records none.
 
     Returns
     -------
     Run
         The new run, complete, with its frames in ascending gap.
     """
-    name = profile if profile is not None else DEFAULT_PROFILE
-    request = ImportRequest(
-        source=Path(source),
-        out=Path(out),
-        profile=load_profile(name),
-        profile_dir=resolve_profile_path(name).parent if profile is not None else None,
-        gaps_file=None if gaps_mm_file is None else Path(gaps_mm_file),
+    given = ImportArguments.checked(
+        source=source,
+        out=out,
+        profile=profile,
+        gaps_mm_file=gaps_mm_file,
         pixel_pitch_mm=pixel_pitch_mm,
-        orientation=Orientation(flip_x, flip_y, transpose),
-        mask_name=mask,
-        mask_cells_file=None if mask_cells_file is None else Path(mask_cells_file),
+        flip_x=flip_x,
+        flip_y=flip_y,
+        transpose=transpose,
+        mask=mask,
+        mask_cells_file=mask_cells_file,
         mask_pitch_mm=mask_pitch_mm,
+        useq_file=useq_file,
+    )
+    name = given.profile if given.profile is not None else DEFAULT_PROFILE
+    request = ImportRequest(
+        source=given.source,
+        out=given.out,
+        profile=load_profile(name),
+        profile_dir=resolve_profile_path(name).parent if given.profile is not None else None,
+        gaps_file=given.gaps_mm_file,
+        pixel_pitch_mm=given.pixel_pitch_mm,
+        orientation=Orientation(given.flip_x, given.flip_y, given.transpose),
+        mask_name=given.mask,
+        mask_cells_file=given.mask_cells_file,
+        mask_pitch_mm=given.mask_pitch_mm,
+        useq_file=given.useq_file,
     )
     import_request(request)
-    return open_run(out)
+    return open_run(given.out)

@@ -13,12 +13,24 @@ tests/test_sensor_model.py, benchmarks/resample.py); both localize every Fig. 5 
 test_paper_fig5.py), and on the demo rig the sensor path also centres the ball on the nearest
 end plane (Δỹ 0.01 voxel against 1.01 resampled), at the same cost per iteration.
 
-Before any frame is read, `prepare` resolves the options (the profile's `[recon]` supplies what
-is not given), applies the binning and region of interest (`recon.resample.SensorWindow`: the
-model uses the binned pitch) and plans the problem; its `estimate` gives the peak memory and
-time, which `reconstruct` logs and checks against the memory available (`check_memory` refuses
-with one line naming a binning that fits). `execute` then runs it. The Cartesian volume is
-resampled a few depth planes at a time, after the operator and the solver's buffers are gone.
+Before any frame is read, `prepare` resolves the options (a `config.recon.ReconOptions`, which
+`reconstruct`'s keywords, the command line's flags and a sweep's tasks are checked into once;
+the profile's `[recon]` supplies what is not given), applies the binning and region of interest
+(`recon.resample.SensorWindow`: the model uses the binned pitch) and plans the problem; its
+`estimate` gives the peak memory and time, which `reconstruct` logs and checks against the
+memory available (`check_memory` refuses with one line naming a binning that fits). The solver
+is looked up in recon's registry (`recon.registry`) as the options are resolved, before any
+frame is read: an unknown name is refused in one line listing the registered ones. `execute`
+then runs it. With `lambda_rel="auto"` λ is chosen from the data as it runs
+(`recon.regularization_choice`), with the noise the run knows (`frame_noise`: the simulated
+camera's model, or its dark frames; GCV where it knows none); the summary's `lambda_choice`
+records the rule, λ and the curve (lambda.png draws it). The Cartesian volume is resampled a few depth planes at a time, after the operator
+and the solver's buffers are gone.
+
+A calibration belongs to its mask: one fitted on another mask than the run's is refused, naming
+both (`calib.record.check_fitted_mask`). A run whose gaps reach beyond the gaps the calibration
+was fitted on (by more than half their spacing) is reconstructed with the calibration's models
+extrapolated, and a warning that the volume's summary also records (`warnings`).
 
 Every frame and dark is checked against its journal checksum as it is read: a run with missing
 or damaged frames is refused (`DamagedRun`, naming them) unless `allow_damaged`, which leaves
@@ -37,15 +49,20 @@ import resource
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from zcam.calib.record import Calibration
+from zcam.calib.record import Calibration, check_fitted_mask
+from zcam.config.arguments import checked_bool
+from zcam.config.camera import SimCamera
 from zcam.config.errors import InputError
-from zcam.config.recon import AUTO
+from zcam.config.names import option, setting
+from zcam.config.profile import Profile
+from zcam.config.recon import AUTO, ReconOptions
+from zcam.config.sim import PointsScene, SpheresScene
 from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
 from zcam.recon.masks import Mask, mask_from_settings
@@ -65,19 +82,17 @@ from zcam.recon.reconstruct import (
     solve_problem,
     window_geometry,
 )
-from zcam.recon.registry import solver_spec
+from zcam.recon.registry import default_lambda_rel, solver_spec
 from zcam.recon.regularization_choice import iterations_budget, noise_energy
 from zcam.recon.resample import SensorWindow
 from zcam.recon.scene import cartesian_axes, to_cartesian
-from zcam.recon.solvers import SolverSpec
 from zcam.rig.storage.runs import Run, open_run
 from zcam.rig.storage.volumes import Reconstruction
-from zcam.rig.workflows.calibrate import RunSource, as_run, warn_saturated
+from zcam.rig.workflows.calibrate import RunSource, as_run, run_mask, warn_saturated
 
 log = logging.getLogger(__name__)
 
 PITCH_RTOL = 1e-6
-KERNELS = ("mask", "psf")
 
 
 def run_frames(run: Run) -> np.ndarray:
@@ -100,7 +115,7 @@ def run_frames(run: Run) -> np.ndarray:
 
 def calibrated_geometry(run: Run, calibration: Calibration) -> StackGeometry:
     """True gaps and drifts of a run's frames from a calibration; checks they belong together."""
-    pitch = run.profile.sensor.pixel_pitch_mm
+    pitch = run.profile.frame_pixel_pitch_mm
     if not math.isclose(pitch, calibration.pixel_pitch_mm, rel_tol=PITCH_RTOL):
         raise InputError(
             f"{run.path}: pixel pitch {pitch} mm differs from the calibration's {calibration.pixel_pitch_mm} mm"
@@ -116,6 +131,32 @@ def calibrated_geometry(run: Run, calibration: Calibration) -> StackGeometry:
             f"{run.path}: the calibration maps this run's stage readings to non-positive gaps"
         )
     return StackGeometry(gaps, np.asarray(calibration.drift_px_at(gaps), dtype=np.float64), pitch)
+
+
+def _named(calibration_path: Path | None) -> str:
+    return str(calibration_path) if calibration_path is not None else "(given as an object)"
+
+
+def extrapolation_note(
+    run: Run, calibration: Calibration, geometry: StackGeometry, calibration_path: Path | None
+) -> str | None:
+    """A warning when the run's gaps reach beyond the gaps the calibration was fitted on by
+    more than half their mean spacing (its scale and drift models are extrapolated there),
+    else None."""
+    fitted = np.asarray(calibration.gaps_mm, dtype=np.float64)[calibration.usable]
+    fitted = fitted[np.isfinite(fitted)]
+    if fitted.size < 2:
+        return None
+    low, high = float(fitted.min()), float(fitted.max())
+    margin = (high - low) / (fitted.size - 1) / 2
+    near, far = float(np.min(geometry.gaps_mm)), float(np.max(geometry.gaps_mm))
+    if low - margin <= near and far <= high + margin:
+        return None
+    return (
+        f"{run.path}: gaps {near:.3f}–{far:.3f} mm reach beyond the {low:.3f}–{high:.3f} mm the "
+        f"calibration {_named(calibration_path)} was fitted on; its gap and drift models are "
+        "extrapolated there (calibrate over the run's whole range)"
+    )
 
 
 def _resolve(path_text: str, near: Path | None) -> Path:
@@ -165,54 +206,6 @@ def kernel_mask(
     return measured
 
 
-def check_options(
-    *,
-    solver: str | None,
-    lambda_rel: float | str | None,
-    iterations: int | None,
-    model: str,
-    kernel: str,
-    depth_range_mm: tuple[float, float] | None,
-    tol: float | None = None,
-    binning: int | None = None,
-    roi_px: Sequence[int] | None = None,
-    scene_margin: SceneMargin | None = None,
-) -> None:
-    """Refuse out-of-range reconstruction options before any work, naming the option."""
-    if solver is not None:
-        solver_spec(solver)
-    if iterations is not None and iterations < 1:
-        raise InputError(f"iterations: expected ≥ 1, got {iterations}")
-    if (
-        lambda_rel is not None
-        and lambda_rel != AUTO
-        and (isinstance(lambda_rel, str) or not (math.isfinite(lambda_rel) and lambda_rel > 0))
-    ):
-        raise InputError(f"lambda_rel: expected a finite value > 0 or auto, got {lambda_rel!r}")
-    if model not in {m.value for m in ModelPath}:
-        raise InputError(
-            f"model: expected one of {', '.join(m.value for m in ModelPath)}, got {model!r}"
-        )
-    if kernel not in KERNELS:
-        raise InputError(f"kernel: expected one of {', '.join(KERNELS)}, got {kernel!r}")
-    if depth_range_mm is not None:
-        near, far = depth_range_mm
-        if not (0 < near < far and math.isfinite(far)):
-            raise InputError(f"depth_range_mm: expected 0 < near < far, got {near} {far}")
-    if tol is not None and not (math.isfinite(tol) and tol >= 0):
-        raise InputError(f"tol: expected a finite value ≥ 0, got {tol}")
-    if binning is not None and not (isinstance(binning, int) and binning >= 1):
-        raise InputError(f"bin: expected an integer ≥ 1, got {binning!r}")
-    if roi_px is not None and (
-        len(roi_px) != 4 or any(not isinstance(v, int) or v < 0 for v in roi_px)
-    ):
-        raise InputError(f"roi: expected four whole numbers x y width height, got {roi_px!r}")
-    if scene_margin is not None and not (
-        scene_margin == "auto" or (isinstance(scene_margin, int) and scene_margin >= 0)
-    ):
-        raise InputError(f"scene_margin: expected auto or a whole number ≥ 0, got {scene_margin!r}")
-
-
 def as_calibration(source: Calibration | str | Path) -> tuple[Calibration, Path | None]:
     """A calibration and the file it came from (None for one given as an object)."""
     if isinstance(source, Calibration):
@@ -220,7 +213,7 @@ def as_calibration(source: Calibration | str | Path) -> tuple[Calibration, Path 
     path = Path(source)
     if path.is_dir():
         raise InputError(
-            f"{path}: expected a calibration file (zcam calibrate --out), got a folder"
+            f"{path}: expected a calibration file (as zcam calibrate writes), got a folder"
         )
     if not path.is_file():
         raise InputError(f"{path}: no such calibration file")
@@ -229,42 +222,49 @@ def as_calibration(source: Calibration | str | Path) -> tuple[Calibration, Path 
 
 @dataclass
 class ReconstructionSetup:
-    """A reconstruction with every option resolved and its problem planned; nothing large
-    is loaded yet (`prepare`). `estimate` is its peak memory and time."""
+    """A reconstruction with every option resolved (`options`: none is None) and its problem
+    planned; nothing large is loaded yet (`prepare`). `estimate` is its peak memory and time."""
 
     run: Run
     calibration: Calibration
     calibration_path: Path | None
-    solver: str
-    lambda_rel: float | str
-    """A value, or "auto" (chosen from the data as the reconstruction runs)."""
-    iterations: int
-    tol: float
-    model: str
-    kernel: str
-    depth_range_mm: tuple[float, float]
+    options: ReconOptions
     window: SensorWindow
-    scene_margin: SceneMargin
     mask: Mask
     geometry: StackGeometry
     """The frames' geometry as the model sees them: windowed and binned."""
     plan: ProblemPlan
     estimate: ResourceEstimate
+    warnings: list[str] = field(default_factory=list)
+    """What `prepare` warned about, which the volume's summary also records."""
+
+    @property
+    def lambda_rel(self) -> float | str:
+        """λ_rel: the option's, else the profile's, else the solver's default; or "auto"
+        (chosen from the data as the reconstruction runs)."""
+        assert self.options.lambda_rel is not None, "prepare resolves it"
+        return self.options.lambda_rel
+
+    @property
+    def auto_lambda(self) -> bool:
+        """λ is chosen from the data (`lambda_rel` "auto")."""
+        return self.options.lambda_rel == AUTO
 
     def summary(self) -> dict[str, Any]:
         """The options and the estimate, as `--dry-run` prints them."""
+        options = self.options
         return {
             "run": str(self.run.path),
-            "solver": self.solver,
+            "solver": options.solver,
             "lambda_rel": self.lambda_rel,
-            "iterations": self.iterations,
-            "tol": self.tol,
-            "model": self.model,
-            "kernel": self.kernel,
-            "depth_range_mm": list(self.depth_range_mm),
+            "iterations": options.iterations,
+            "tol": options.tol,
+            "model": options.model,
+            "kernel": options.kernel,
+            "depth_range_mm": list(options.depth_range_mm),
             "bin": self.window.binning,
             "roi": list(self.window.roi_px) if self.window.roi_px else None,
-            "scene_margin": self.scene_margin,
+            "scene_margin": options.scene_margin,
             "frame_shape": list(self.plan.frame_shape),
             "pixel_pitch_mm": self.geometry.pixel_pitch_mm,
             "estimate": self.estimate.to_dict(),
@@ -299,13 +299,6 @@ def frame_shape(run: Run) -> tuple[int, int]:
     return int(rows), int(cols)
 
 
-def _roi(values: Sequence[int] | None) -> tuple[int, int, int, int] | None:
-    if values is None:
-        return None
-    x, y, width, height = (int(v) for v in values)
-    return x, y, width, height
-
-
 def _load_bytes(run: Run, window: SensorWindow, noise: bool = False) -> int:
     """What `run_frames` and the window hold at once: the stored stack, its float32 copy and
     the binned copy (or the darks being averaged); with `noise` (λ chosen from the data), the
@@ -328,74 +321,44 @@ def _rates(fft: tuple[int, ...]) -> MachineRates:
 def prepare(
     run: RunSource,
     calibration: Calibration | str | Path,
+    options: ReconOptions | None = None,
     *,
-    solver: str | None = None,
-    lambda_rel: float | str | None = None,
-    iterations: int | None = None,
-    tol: float | None = None,
-    model: str = ModelPath.SENSOR.value,
-    kernel: str = "mask",
-    planes: str | Sequence[int] = "all",
-    depth_range_mm: tuple[float, float] | None = None,
-    binning: int | None = None,
-    roi_px: Sequence[int] | None = None,
-    scene_margin: SceneMargin | None = None,
     allow_damaged: bool = False,
 ) -> ReconstructionSetup:
-    """Resolve a reconstruction's options against the run's profile and plan it (no frames
-    are read). Parameters as `reconstruct`."""
-    check_options(
-        solver=solver,
-        lambda_rel=lambda_rel,
-        iterations=iterations,
-        model=model,
-        kernel=kernel,
-        depth_range_mm=depth_range_mm,
-        tol=tol,
-        binning=binning,
-        roi_px=roi_px,
-        scene_margin=scene_margin,
-    )
-    run = as_run(run).verified(allow_damaged)
+    """Resolve a reconstruction's options (checked: `ReconOptions.checked`; default: all left
+    to the profile) against the run's profile and recon's solver registry, and plan it; no
+    frames are read. `allow_damaged` as `reconstruct`'s."""
+    opened = as_run(run)
+    resolved = resolve_options(opened, options or ReconOptions())
+    run = opened.verified(allow_damaged)
     warn_saturated(run)
     calibration, calibration_path = as_calibration(calibration)
-    settings = run.profile.recon
-    near, far = depth_range_mm or (settings.depth_near_mm, settings.depth_far_mm)
-    spec = _solver(solver, run)
-    if model not in spec.models:
-        raise InputError(
-            f"solver {spec.name}: solves the {' or '.join(spec.models)} model only, got model "
-            f"{model} (--model {spec.models[0]})"
-        )
-    solver = spec.name
-    window = SensorWindow(
-        binning or settings.bin, _roi(roi_px if roi_px is not None else settings.roi)
-    )
-    margin = scene_margin if scene_margin is not None else settings.scene_margin
+    auto = resolved.lambda_rel == AUTO
+    near, far = resolved.depth_range_mm
+    window = SensorWindow(resolved.binning, resolved.roi_px)
+    check_fitted_mask(calibration, run_mask(run), str(run.path), _named(calibration_path))
     full = calibrated_geometry(run, calibration)
+    note = extrapolation_note(run, calibration, full, calibration_path)
+    if note is not None:
+        warnings.warn(note, stacklevel=2)
     full_shape = frame_shape(run)
     geometry = window_geometry(full, full_shape, window)
-    mask = kernel_mask(kernel, run, calibration, calibration_path)
+    mask = kernel_mask(resolved.kernel, run, calibration, calibration_path)
     plan = plan_problem(
         geometry,
         window.shape(full_shape),
         mask,
         depth_near_mm=near,
         depth_far_mm=far,
-        model=ModelPath(model),
-        planes=planes if isinstance(planes, str) else list(planes),
-        scene_margin=margin,
+        model=ModelPath(resolved.model),
+        planes=resolved.planes,
+        scene_margin=resolved.scene_margin,
         off_axis=window.roi_px is not None,
     )
-    iterations = iterations or settings.iterations
-    chosen_lambda = next(
-        lam for lam in (lambda_rel, settings.lambda_rel, spec.default_lambda_rel) if lam
-    )
-    auto = chosen_lambda == AUTO
     estimate = estimate_resources(
         plan,
-        solver=solver,
-        iterations=iterations_budget(iterations) if auto else iterations,
+        solver=resolved.solver,
+        iterations=iterations_budget(resolved.iterations) if auto else resolved.iterations,
         rates=_rates(plan.fft_shape),
         baseline_bytes=resident_bytes(),
         load_bytes=_load_bytes(run, window, auto),
@@ -406,30 +369,39 @@ def prepare(
         run=run,
         calibration=calibration,
         calibration_path=calibration_path,
-        solver=solver,
-        lambda_rel=chosen_lambda,
-        iterations=iterations,
-        tol=tol if tol is not None else settings.tol,
-        model=model,
-        kernel=kernel,
-        depth_range_mm=(near, far),
+        options=resolved,
         window=window,
-        scene_margin=margin,
         mask=mask,
         geometry=geometry,
         plan=plan,
         estimate=estimate,
+        warnings=[] if note is None else [note],
     )
 
 
-def _solver(name: str | None, run: Run) -> SolverSpec:
-    """The registry entry of `name`, or of the run profile's `recon.solver`."""
-    if name is not None:
-        return solver_spec(name)
-    try:
-        return solver_spec(run.profile.recon.solver)
-    except InputError as exc:
-        raise InputError(f"{run.path}: recon.{exc}") from None
+def known_solver(options: ReconOptions) -> ReconOptions:
+    """`options`, with the solver they name (if any) looked up in recon's registry first: an
+    unknown one is refused in one line listing the registered ones, before any work."""
+    if "solver" in options.model_fields_set:
+        solver_spec(options.solver)
+    return options
+
+
+def resolve_options(run: Run, options: ReconOptions) -> ReconOptions:
+    """`options` resolved against the run profile's `[recon]` block (`ReconOptions.resolved`),
+    with its solver looked up in recon's registry first: an unknown name is refused in one line
+    listing the registered ones, naming the option, or the profile's `recon.solver` when it
+    came from there; a solver that cannot solve the chosen model says which it solves."""
+    if "solver" in options.model_fields_set:
+        spec = solver_spec(options.solver)
+    else:
+        spec = solver_spec(run.profile.recon.solver, f"{run.path}: recon.solver")
+    if options.model not in spec.models:
+        raise InputError(
+            f"solver {spec.name}: solves the {' or '.join(spec.models)} model only, got model "
+            f"{options.model} ({setting('model', spec.models[0])})"
+        )
+    return options.resolved(run.profile.recon, default_lambda_rel)
 
 
 MAX_SUGGESTED_BIN = 16
@@ -442,7 +414,7 @@ def check_memory(setup: ReconstructionSetup, available_bytes: int | None = None)
     needed = setup.estimate.peak_bytes
     if needed <= free:
         return
-    advice = "no binning up to 16 fits; free memory or use --roi"
+    advice = f"no binning up to {MAX_SUGGESTED_BIN} fits; free memory or use {option('roi_px')}"
     full_shape = frame_shape(setup.run)
     for factor in range(setup.window.binning + 1, MAX_SUGGESTED_BIN + 1):
         window = SensorWindow(factor, setup.window.roi_px)
@@ -456,27 +428,29 @@ def check_memory(setup: ReconstructionSetup, available_bytes: int | None = None)
                 ),
                 shape,
                 setup.mask,
-                depth_near_mm=setup.depth_range_mm[0],
-                depth_far_mm=setup.depth_range_mm[1],
-                model=ModelPath(setup.model),
+                depth_near_mm=setup.options.depth_range_mm[0],
+                depth_far_mm=setup.options.depth_range_mm[1],
+                model=ModelPath(setup.options.model),
                 planes=setup.plan.planes,
-                scene_margin=setup.scene_margin,
+                scene_margin=setup.options.scene_margin,
                 off_axis=window.roi_px is not None,
             )
         except InputError:
             break
+        auto = setup.auto_lambda
+        iterations = setup.options.iterations
         estimate = estimate_resources(
             trial_plan,
-            solver=setup.solver,
-            iterations=setup.iterations,
+            solver=setup.options.solver,
+            iterations=iterations_budget(iterations) if auto else iterations,
             rates=_rates(trial_plan.fft_shape),
             baseline_bytes=needed - max(setup.estimate.phases_bytes.values()),
-            load_bytes=_load_bytes(setup.run, window, setup.lambda_rel == AUTO),
+            load_bytes=_load_bytes(setup.run, window, auto),
             separable_mask=separable_terms(setup.mask) is not None,
-            lambda_path=setup.lambda_rel == AUTO,
+            lambda_path=auto,
         )
         if estimate.peak_bytes <= free:
-            advice = f"try --bin {factor}"
+            advice = f"try {setting('binning', factor)}"
             break
     raise InputError(f"needs {format_bytes(needed)}, {format_bytes(free)} free: {advice}")
 
@@ -512,7 +486,8 @@ def reconstruct(
         A name of recon's solver registry (`zcam.recon.registry.solver_names()`): ``"sparsa"``
         (non-negative L1, the fastest to its minimum), ``"fista"`` (L1), ``"tv"`` (3D total
         variation), ``"tikhonov"`` (CG), ``"admm"``, ``"admm-tv"``, ``"admm-tikhonov"`` (ADMM,
-        resampled model). Default: the run profile's ``recon.solver``.
+        resampled model), or one registered with `zcam.recon.registry.register_solver`.
+        Default: the run profile's ``recon.solver`` (``"sparsa"``).
     lambda_rel
         Regularization relative to the data (λ_abs = λ_rel·‖Aᵀi‖∞ with ‖A‖ = 1; ·‖A‖² for
         Tikhonov), or ``"auto"``: chosen from the data, by the discrepancy principle where the
@@ -541,12 +516,15 @@ def reconstruct(
         (x, y, width, height): the region of interest in pixels of the full frame, before
         binning. Default: ``recon.roi``, else the whole frame.
     scene_margin
-        Voxels the scene extends beyond the measurement on each side laterally, or ``"auto"``:
-        enough to hold every point whose shadow falls on the sensor at some gap (at the
-        paper's size 200 a side, 15× the scene voxels and about 5× the time per iteration).
-        Default: ``recon.scene_margin``.
+        Voxels the scene extends beyond the measurement on each side laterally, or a field:
+        ``"auto"``, the field the measurement constrains well (every point whose shadow covers
+        the measurement's centre at every gap; at the paper's size 45 and 15 voxels a side,
+        about 1.35× the time per iteration of 0), or ``"full"``, every point whose shadow
+        falls on the sensor at some gap (200 a side there, 15× the scene voxels and about 6×
+        the time per iteration). Default: ``recon.scene_margin`` (``"auto"``).
     progress
-        Show the solver's progress bar on stderr.
+        Show the solver's progress bar on stderr, whether or not it is a terminal (in a
+        notebook too).
     allow_damaged
         Leave out frames that are missing or fail their checksum (listed in the summary's
         ``skipped_frames``) instead of refusing the run.
@@ -561,22 +539,24 @@ def reconstruct(
     Raises `InputError` before anything large is allocated when the estimated peak memory
     exceeds the memory available ("needs 31 GB, 22 GB free: try --bin 2").
     """
-    setup = prepare(
-        run,
-        calibration,
-        solver=solver,
-        lambda_rel=lambda_rel,
-        iterations=iterations,
-        tol=tol,
-        model=model,
-        kernel=kernel,
-        planes=planes,
-        depth_range_mm=depth_range_mm,
-        binning=binning,
-        roi_px=roi_px,
-        scene_margin=scene_margin,
-        allow_damaged=allow_damaged,
+    options = known_solver(
+        ReconOptions.from_keywords(
+            solver=solver,
+            lambda_rel=lambda_rel,
+            iterations=iterations,
+            tol=tol,
+            model=model,
+            kernel=kernel,
+            planes=planes,
+            depth_range_mm=depth_range_mm,
+            binning=binning,
+            roi_px=roi_px,
+            scene_margin=scene_margin,
+        )
     )
+    progress = checked_bool("progress", progress)
+    allow_damaged = checked_bool("allow_damaged", allow_damaged)
+    setup = prepare(run, calibration, options, allow_damaged=allow_damaged)
     log.info("estimate: %s", setup.estimate.describe())
     check_memory(setup)
     return execute(setup, progress=progress)
@@ -602,7 +582,7 @@ def frame_noise(run: Run, frames: np.ndarray) -> tuple[np.ndarray | None, str]:
     darks = run.completed("dark")
     n_dark = 0 if darks is None else len(darks)
     profile = run.profile
-    if profile.camera.kind == "sim" and profile.sim is not None:
+    if isinstance(profile.camera, SimCamera) and profile.sim is not None:
         noise = profile.sim.noise
         full_scale = 2**profile.sensor.bit_depth - 1
         adu_per_e = noise.adu_per_e or (full_scale - noise.dark_offset_adu) / noise.full_well_e
@@ -631,19 +611,19 @@ def execute(
     """Run a prepared reconstruction; `cache` reuses operators built for the same mask, grids
     and geometry (a sweep's worker keeps one), `workers` FFT threads (default: every core)."""
     start = time.perf_counter()
-    run, plan = setup.run, setup.plan
-    auto = setup.lambda_rel == AUTO
+    run, plan, options = setup.run, setup.plan, setup.options
+    auto = setup.auto_lambda
     raw = run_frames(run)
     frames = setup.window.apply(raw)
     variance, noise_source = frame_noise(run, raw) if auto else (None, "")
     del raw
-    near, far = setup.depth_range_mm
+    near, far = options.depth_range_mm
     log.info(
         "%d frames of %d×%d (bin %d), %s model, %s kernel, depths %g–%g mm",
         *frames.shape,
         setup.window.binning,
-        setup.model,
-        setup.kernel,
+        options.model,
+        options.kernel,
         near,
         far,
     )
@@ -667,11 +647,11 @@ def execute(
     solve_start = time.perf_counter()
     solution = solve_problem(
         problem,
-        solver=setup.solver,
+        solver=options.solver,
         lambda_rel=setup.lambda_rel,
-        iterations=setup.iterations,
-        tol=setup.tol,
-        progress=None if progress else False,
+        iterations=options.iterations,
+        tol=options.tol,
+        progress=progress,
         rank=setup.estimate.deflation_rank or None,
         noise=energy,
     )
@@ -690,32 +670,35 @@ def execute(
     del problem
     log.info(
         "%s: %d iterations in %.1f s (%s)",
-        setup.solver,
+        options.solver,
         result.iterations,
         result.elapsed_s,
         result.stop_reason,
     )
     cartesian, axes_mm = cartesian_volume(result.volume, scene)
     summary = {
-        "title": f"{run.path.name}: {setup.solver}, λ_rel {lambda_rel:.3g}"
-        f"{' (auto)' if auto else ''}, {setup.model} model",
-        "run": str(run.path),
-        "calibration": str(setup.calibration_path) if setup.calibration_path else None,
-        "solver": setup.solver,
+        "title": (
+            f"{run.path.name}: {options.solver}, λ_rel {lambda_rel:.3g}"
+            f"{' (auto)' if auto else ''}, {options.model} model"
+        ),
+        "run": os.path.abspath(run.path),
+        "calibration": os.path.abspath(setup.calibration_path) if setup.calibration_path else None,
+        "solver": options.solver,
         "lambda_rel": lambda_rel,
         "lambda_abs": result.lambda_abs,
         "iterations": result.iterations,
-        "tol": setup.tol,
+        "tol": options.tol,
         "stop_reason": str(result.stop_reason),
-        "model": setup.model,
-        "kernel": setup.kernel,
+        "model": options.model,
+        "kernel": options.kernel,
         "planes": plan.planes,
         "skipped_frames": run.skipped_json(),
+        "warnings": list(setup.warnings),
         "depth_range_mm": [near, far],
         "bin": setup.window.binning,
         "roi": list(setup.window.roi_px) if setup.window.roi_px else None,
         "pixel_pitch_mm": setup.geometry.pixel_pitch_mm,
-        "scene_margin": setup.scene_margin,
+        "scene_margin": options.scene_margin,
         "scene_shape": list(scene.shape),
         "estimate": setup.estimate.to_dict(),
         "history": result.history,
@@ -733,7 +716,21 @@ def execute(
         model_volume=result.volume,
         scene_grid=scene,
         summary=summary,
+        truth_mm=simulated_truth_mm(run.profile),
     )
+
+
+def simulated_truth_mm(profile: Profile) -> np.ndarray | None:
+    """The (x, y, z) mm centres of the profile's simulated points or balls when its frames are
+    renders of them (the virtual camera), else None: what the figures mark as the truth."""
+    scene = profile.sim.scene if profile.sim is not None else None
+    if profile.camera.kind != "sim":
+        return None
+    if isinstance(scene, SpheresScene):
+        return np.asarray(scene.centres_mm, dtype=np.float64).reshape(-1, 3)
+    if isinstance(scene, PointsScene):
+        return np.asarray(scene.positions_mm, dtype=np.float64).reshape(-1, 3)
+    return None
 
 
 CARTESIAN_CHUNK_PLANES = 8

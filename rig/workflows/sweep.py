@@ -20,9 +20,20 @@ Where the tasks run:
   opens the run and reads its frames from the run's Zarr itself, and returns the small
   summary; the volume goes straight to DIR. A worker keeps its operators
   (`recon.reconstruct.OperatorCache`, one per worker thread), so the kernel, its spectrum and
-  the operator's eigenpairs are built once per geometry, not once per task. A worker that dies
-  mid-task has its task rescheduled by the scheduler (up to its `allowed-failures`).
+  the operator's eigenpairs are built once per geometry, not once per task.
 - without dask, in this process, one task after another (with a warning that says so).
+
+The local cluster is reachable by this user only (DESIGN.md §6a, the threat model): its
+scheduler, nannies and workers listen on 127.0.0.1 over TLS with mutual authentication, with a
+certificate and key made for this sweep and held in memory (`distributed.security.Security
+.temporary()`, which needs `cryptography`, part of the `dask` extra), so another local user's
+client cannot connect, let alone run code; its dashboard is off.
+
+Lost workers end a sweep in bounded time: a task whose worker dies is retried up to
+`TASK_RETRIES` times and then fails with a line naming it; a sweep left with no worker for
+`NO_WORKER_S` (their nannies could not restart them) fails every task not yet finished; a local
+cluster whose workers die while it starts is started again, up to `CLUSTER_START_TRIES` times.
+The finished volumes are kept, so `--resume` completes the sweep.
 
 A finished volume is never recomputed: a task whose folder already holds a complete volume
 (volume folders appear by an atomic rename) returns its summary, so `resume=True` continues a
@@ -49,8 +60,10 @@ from tqdm import tqdm
 from zcam.calib.record import Calibration
 from zcam.config.errors import InputError
 from zcam.config.files import write_json_atomic
+from zcam.config.recon import ReconOptions
 from zcam.recon.operator import usable_cores
 from zcam.recon.reconstruct import OperatorCache
+from zcam.rig.errors import RigError
 from zcam.rig.storage.volume_figures import max_projections, write_comparison
 from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows.calibrate import RunSource, as_run
@@ -58,8 +71,8 @@ from zcam.rig.workflows.reconstruct import (
     ReconstructionSetup,
     as_calibration,
     available_memory_bytes,
-    check_options,
     execute,
+    known_solver,
     prepare,
 )
 
@@ -101,7 +114,9 @@ def setting_name(solver: str, lambda_rel: float | str, model: str) -> str:
 
 
 def _dask() -> Any | None:
+    """dask.distributed, or None when it (or `cryptography`, which its TLS needs) is missing."""
     try:
+        import cryptography  # noqa: F401
         import distributed
     except ImportError:
         return None
@@ -127,7 +142,7 @@ def run_task(spec: dict[str, Any]) -> dict[str, Any]:
     if (out / SUMMARY_NAME).is_file():
         summary = json.loads((out / SUMMARY_NAME).read_text(encoding="utf-8"))
         return {"status": "kept", "summary": summary, "out": str(out), "task_s": 0.0}
-    setup = prepare(spec["run"], spec["calibration"], **spec["options"])
+    setup = prepare(spec["run"], spec["calibration"], spec["options"])
     cache = _worker_cache()
     builds = cache.builds
     result = execute(setup, progress=False, cache=cache, workers=spec["fft_workers"])
@@ -174,7 +189,7 @@ def reconstruct_many(
     out: str | Path,
     *,
     settings: Sequence[dict[str, Any]] | None = None,
-    scheduler: str | None = None,
+    scheduler: str | Any | None = None,
     n_workers: int | None = None,
     resume: bool = False,
     progress: bool = True,
@@ -196,8 +211,9 @@ def reconstruct_many(
         Dicts of ``solver``, ``lambda_rel`` and ``model`` (any left out, or None, take the
         `reconstruct` default). Default: one setting of defaults.
     scheduler
-        A dask scheduler address (``tcp://host:8786``); default: a `LocalCluster` sized to the
-        machine (`n_workers` processes of one thread, FFT threads cores // workers).
+        A dask scheduler address (``tcp://host:8786``) or cluster object (its security is
+        used); default: a `LocalCluster` sized to the machine (`n_workers` processes of one
+        thread, FFT threads cores // workers; `local_cluster`).
     resume
         Continue in an existing `out`, keeping every volume already finished there.
     callback
@@ -206,27 +222,57 @@ def reconstruct_many(
         False runs the tasks in this process one after another.
     options
         The other keywords of `reconstruct` (iterations, tol, kernel, planes, depth_range_mm,
-        binning, roi_px, scene_margin), the same for every task.
+        binning, roi_px, scene_margin), the same for every task; each task's are checked
+        into one `config.recon.ReconOptions` before any work.
 
     Returns
     -------
     SweepOutcome
         `.results` (one `TaskResult` per task, in sweep order) and `.index` (sweep.json).
     """
-    out = Path(out)
-    settings = [dict(s) for s in (settings or [{}])]
+    common = ReconOptions.from_keywords(**options)
+    return run_sweep(
+        runs,
+        calibration,
+        out,
+        sweep_options(common, settings or [{}]),
+        scheduler=scheduler,
+        n_workers=n_workers,
+        resume=resume,
+        progress=progress,
+        callback=callback,
+        use_dask=use_dask,
+    )
+
+
+def sweep_options(common: ReconOptions, settings: Sequence[dict[str, Any]]) -> list[ReconOptions]:
+    """One task's options per setting (a dict of `SETTING_KEYS`, None not given) over `common`,
+    each checked (InputError naming the option; a solver against recon's registry)."""
+    choices = []
     for setting in settings:
         unknown = set(setting) - set(SETTING_KEYS)
         if unknown:
             raise InputError(f"settings: unknown keys {sorted(unknown)}; expected {SETTING_KEYS}")
-        check_options(
-            solver=setting.get("solver"),
-            lambda_rel=setting.get("lambda_rel"),
-            iterations=options.get("iterations"),
-            model=setting.get("model") or "sensor",
-            kernel=options.get("kernel", "mask"),
-            depth_range_mm=options.get("depth_range_mm"),
-        )
+        choices.append(known_solver(common.updated(**setting)))
+    return choices
+
+
+def run_sweep(
+    runs: Sequence[RunSource],
+    calibration: Calibration | str | Path,
+    out: str | Path,
+    choices: Sequence[ReconOptions],
+    *,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    callback: Callable[[TaskResult], Any] | None = None,
+    use_dask: bool = True,
+) -> SweepOutcome:
+    """`reconstruct_many` with each setting's options checked already (`sweep_options`: they
+    differ in `SETTING_KEYS` alone)."""
+    out = Path(out)
     if out.exists() and not resume:
         raise InputError(f"{out}: already exists; choose another folder, or resume")
     if out.exists() and not out.is_dir():
@@ -239,12 +285,11 @@ def reconstruct_many(
     calibration_spec: Calibration | str = (
         str(calibration_path.resolve()) if calibration_path is not None else calibration_object
     )
-    tasks: list[tuple[str, str, dict[str, Any], ReconstructionSetup]] = []
+    tasks: list[tuple[str, str, ReconOptions, ReconstructionSetup]] = []
     for run, name in zip(opened, names, strict=True):
-        for setting in settings:
-            chosen = {**options, **{k: v for k, v in setting.items() if v is not None}}
-            setup = prepare(run, calibration_object, **chosen)
-            label = setting_name(setup.solver, setup.lambda_rel, setup.model)
+        for chosen in choices:
+            setup = prepare(run, calibration_object, chosen)
+            label = setting_name(setup.options.solver, setup.lambda_rel, setup.options.model)
             tasks.append((name, label, chosen, setup))
     labels = [(name, label) for name, label, _, _ in tasks]
     if len(set(labels)) != len(labels):
@@ -254,16 +299,19 @@ def reconstruct_many(
     distributed = _dask() if use_dask else None
     if use_dask and distributed is None:
         warnings.warn(
-            "dask.distributed is not installed, so the sweep runs its tasks one after another "
-            "in this process (pip install 'zcam[dask]' for a parallel sweep)",
+            "dask.distributed is not installed (or cryptography, which its TLS needs, is not), "
+            "so the sweep runs its tasks one after another in this process (pip install "
+            "'zcam[dask]' for a parallel sweep)",
             stacklevel=2,
         )
     index: dict[str, Any] = {
         "schema_version": SWEEP_SCHEMA_VERSION,
         "calibration": str(calibration_path) if calibration_path else None,
         "runs": [str(run.path) for run in opened],
-        "settings": settings,
-        "options": {k: v for k, v in options.items()},
+        "settings": [
+            {k: v for k, v in choice.given().items() if k in SETTING_KEYS} for choice in choices
+        ],
+        "options": {k: v for k, v in choices[0].given().items() if k not in SETTING_KEYS},
         "estimate_peak_bytes": peak,
         "tasks": [],
     }
@@ -308,7 +356,8 @@ def _write_comparison(
     rows = []
     for (run, setting), outcome in zip(labels, outcomes, strict=True):
         volume = open_volume(outcome["out"])
-        rows.append((f"{run} / {setting}", max_projections(volume.volume), volume.axes_mm))
+        title = f"{run} / {setting}"
+        rows.append((title, max_projections(volume.volume), volume.axes_mm, volume.truth_mm))
     write_comparison(path, rows)
 
 
@@ -325,7 +374,10 @@ def _record(
     index["tasks"] = [_task_entry(*labels[j], done[j]) for j in sorted(done)]
     write_json_atomic(out / INDEX_NAME, index)
     status = outcome["status"]
-    log.info("%s/%s: %s", *labels[k], status)
+    if status == "failed":
+        log.warning("%s/%s: failed: %s", *labels[k], outcome["error"])
+    else:
+        log.info("%s/%s: %s", *labels[k], status)
     if callback is not None and status != "failed":
         callback(
             TaskResult(
@@ -382,26 +434,89 @@ def dask_setup(worker: Any) -> None:
     import matplotlib.figure  # noqa: F401
 
 
+TASK_RETRIES = 3
+"""How many times a task is started again after its worker died running it (dask's
+`allowed-failures`); one more death fails it (`KilledWorker`)."""
+NO_WORKER_S = 60.0
+"""How long a sweep waits with no worker at all (killed, and their nannies could not restart
+them) before it fails the tasks not yet finished."""
+CLUSTER_START_TRIES = 3
+"""How many times a local cluster whose workers die while it starts is started afresh."""
+_POLL_S = 1.0
+"""How often a sweep with nothing finishing looks for its workers (a finished task is taken at
+once)."""
+
+
 def local_cluster(distributed: Any, workers: int) -> Any:
-    """A `LocalCluster` of `workers` processes with one thread each, with `QUIET_CLUSTER`'s
-    settings, each worker importing zcam as it starts (`PRELOAD`). Its workers start with
-    distributed's BLAS and OpenMP thread limits but glibc's own allocator settings:
-    distributed also sets MALLOC_TRIM_THRESHOLD_=65536, and setting it fixes glibc's mmap
-    threshold at 128 kB, so every FFT temporary above that (a plane's transform) is mapped,
-    faulted in and unmapped again; at the paper's size that made each FISTA iteration 37 %
-    slower."""
+    """A `LocalCluster` of `workers` processes with one thread each, on 127.0.0.1 over TLS
+    with a certificate of its own (see the module docstring), no dashboard, `QUIET_CLUSTER`'s
+    settings and `TASK_RETRIES`, each worker importing zcam as it starts (`PRELOAD`). Its
+    workers start with distributed's BLAS and OpenMP thread limits but glibc's own allocator
+    settings: distributed also sets MALLOC_TRIM_THRESHOLD_=65536, and setting it fixes glibc's
+    mmap threshold at 128 kB, so every FFT temporary above that (a plane's transform) is
+    mapped, faulted in and unmapped again; at the paper's size that made each FISTA iteration
+    37 % slower. A start whose workers die is tried again (`CLUSTER_START_TRIES`), then
+    refused with a RigError."""
     import dask
+    from distributed.security import Security
 
     environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}))
     environ.pop("MALLOC_TRIM_THRESHOLD_", None)
-    with dask.config.set({**QUIET_CLUSTER, "distributed.nanny.pre-spawn-environ": environ}):
-        return distributed.LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=":0",
-            preload=[PRELOAD],
-        )
+    config = {
+        **QUIET_CLUSTER,
+        "distributed.nanny.pre-spawn-environ": environ,
+        "distributed.scheduler.allowed-failures": TASK_RETRIES,
+    }
+    attempt = 1
+    while True:
+        try:
+            with dask.config.set(config):
+                return distributed.LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    protocol="tls://",
+                    security=Security.temporary(),
+                    dashboard_address=None,
+                    preload=[PRELOAD],
+                )
+        except (RuntimeError, OSError) as error:
+            if attempt == CLUSTER_START_TRIES:
+                raise RigError(
+                    "dask LocalCluster",
+                    "start",
+                    detail=f"its workers died while it started, {CLUSTER_START_TRIES} times "
+                    f"({error}); run the sweep again (--resume keeps its finished volumes)",
+                ) from None
+            log.warning("the local dask cluster failed to start (%s); starting it again", error)
+            attempt += 1
+
+
+def _lost_task(label: tuple[str, str], why: str) -> RigError:
+    return RigError(
+        f"sweep task {label[0]}/{label[1]}",
+        "reconstruct",
+        detail=f"{why}; --resume completes it",
+    )
+
+
+def _outcome(
+    distributed: Any, future: Any, spec: dict[str, Any], label: tuple[str, str]
+) -> dict[str, Any] | None:
+    """A finished future's outcome, its failure (a task whose workers kept dying named), or
+    None when its result was lost with its worker before it could be fetched (the scheduler
+    runs the task again, which finds its volume written: "kept")."""
+    try:
+        outcome: dict[str, Any] = future.result(timeout=_POLL_S)
+        return outcome
+    except TimeoutError:
+        return None
+    except distributed.KilledWorker:
+        why = f"its worker died {TASK_RETRIES + 1} times while running it"
+        return _failed(spec, _lost_task(label, why))
+    except Exception as error:
+        return _failed(spec, error)
 
 
 def _run_distributed(
@@ -410,7 +525,7 @@ def _run_distributed(
     labels: list[tuple[str, str]],
     index: dict[str, Any],
     out: Path,
-    scheduler: str | None,
+    scheduler: str | Any | None,
     n_workers: int | None,
     peak_bytes: int,
     progress: bool,
@@ -430,9 +545,10 @@ def _run_distributed(
             client = distributed.Client(scheduler, timeout="10s")
         except OSError as error:
             raise InputError(f"--scheduler {scheduler}: cannot connect ({error})") from None
-        index["scheduler"] = scheduler
-    log.info("dask dashboard: %s", client.dashboard_link)
+        index["scheduler"] = str(getattr(scheduler, "scheduler_address", scheduler))
+        log.info("dask dashboard: %s", client.dashboard_link)
     done: dict[int, dict[str, Any]] = {}
+    record_to = (labels, index, out, done, callback)
     try:
         futures = {
             client.submit(
@@ -443,15 +559,36 @@ def _run_distributed(
             ): k
             for k, spec in enumerate(specs)
         }
+        pending = set(futures)
+        no_worker_since: float | None = None
         with tqdm(total=len(specs), desc="sweep", unit="task", disable=not progress) as bar:
-            for future in distributed.as_completed(futures):
-                k = futures[future]
+            while pending:
                 try:
-                    outcome = future.result()
-                except Exception as error:
-                    outcome = _failed(specs[k], error)
-                _record(k, outcome, labels, index, out, done, callback)
-                bar.update(1)
+                    finished, pending = distributed.wait(
+                        pending, timeout=_POLL_S, return_when="FIRST_COMPLETED"
+                    )
+                except TimeoutError:
+                    finished = set()
+                for future in finished:
+                    k = futures[future]
+                    outcome = _outcome(distributed, future, specs[k], labels[k])
+                    if outcome is None:
+                        pending.add(future)
+                        continue
+                    _record(k, outcome, *record_to)
+                    bar.update(1)
+                if not pending or client.nthreads():
+                    no_worker_since = None
+                    continue
+                no_worker_since = no_worker_since or time.monotonic()
+                if time.monotonic() - no_worker_since > NO_WORKER_S:
+                    client.cancel(list(pending))
+                    why = f"the sweep had no dask worker for {NO_WORKER_S:g} s"
+                    for future in pending:
+                        k = futures[future]
+                        _record(k, _failed(specs[k], _lost_task(labels[k], why)), *record_to)
+                        bar.update(1)
+                    break
     finally:
         client.close()
         if cluster is not None:
