@@ -204,7 +204,11 @@ PROBES: dict[type, list[tuple[Any, set[str]]]] = {
 }
 """For each type of value: wrong inputs, and the pydantic error types that say why (a wrong
 input refused for another reason, such as True read as 1 and then out of range, fails)."""
-OWN_CHECK = {("OpenCVCamera", "source"), ("SensorSettings", "bit_depth")}
+OWN_CHECK = {
+    ("OpenCVCamera", "source"),
+    ("SensorSettings", "bit_depth"),
+    ("ReconSettings", "lambda_rel"),  # a number or "auto", one message for both
+}
 """Fields whose own validator refuses a wrong type first (a `value_error` naming the type)."""
 ALSO_VALID = {("OpenCVCamera", "source"): ("1",), ("ReconSettings", "scene_margin"): (5,)}
 """Probes that are right for a field of two types (a camera source is an index or a path)."""

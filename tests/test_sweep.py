@@ -19,8 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from zcam.config.errors import InputError
 from zcam.recon.grids import inverse_gaps_mm
 from zcam.recon.masks import mask_from_name
+from zcam.recon.registry import solver_choices
 from zcam.rig.cli import main as zcam
 from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows import sweep
@@ -171,6 +173,21 @@ def test_without_dask_a_sweep_runs_sequentially_and_says_so(runs, tmp_path, monk
         )
     assert outcome.index["scheduler"] == "sequential"
     assert any("dask.distributed is not installed" in str(w.message) for w in caught)
+
+
+def test_a_sweep_naming_an_unknown_solver_is_refused_before_any_task(runs, tmp_path):
+    """The registry's one line, listing the registered solvers, before the sweep's folder."""
+    with pytest.raises(InputError) as refused:
+        reconstruct_many(
+            [runs / "run-a"],
+            runs / "cal.json",
+            tmp_path / "sweep",
+            settings=[{"solver": "sparsa"}, {"solver": "nosuch"}],
+            use_dask=False,
+            **OPTIONS,
+        )
+    assert str(refused.value) == f"solver: expected {solver_choices()}, got 'nosuch'"
+    assert "'sparsa'" in str(refused.value) and not (tmp_path / "sweep").exists()
 
 
 @pytest.mark.slow
