@@ -40,7 +40,7 @@ COMMANDS = (
     "live",
     "inspect",
     "export",
-    "importing",
+    "import_stack",
     "calibrate",
     "reconstruct",
     "resolution",

@@ -9,7 +9,7 @@ uniform in 1/gap, scene depths 5–10 mm), and the masks the paper's. Masks are 
 
 A one-line summary per mask (or analysis.json with `--json`) goes to stdout, progress (the
 `zcam.recon.analysis` logger) to stderr unless `-q`. `--out` must not exist unless `--overwrite`; the
-folder is built beside it and moved into place once complete (`zcam.rig.storage.outputs`), so a
+folder is built beside it and moved into place once complete (`zcam.rig.storage.output_folders`), so a
 failure or an interrupt leaves no folder, or the old one as it was.
 """
 
@@ -29,7 +29,7 @@ def _command(args: argparse.Namespace) -> int:
         raise InputError(f"--planes: expected K ≥ 1, got {args.planes}")
     if not 0 < args.noise_floor < 1:
         raise InputError(f"--noise-floor: expected 0 < value < 1, got {args.noise_floor}")
-    from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
+    from zcam.rig.storage.output_folders import check_output_folder, move_into_place, staging_folder
 
     out = check_output_folder(args.out, overwrite=args.overwrite)
 

@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 def check_out(out: Path) -> None:
     """Refuse an --out that cannot be written, before any fitting or acquisition."""
-    from zcam.rig.storage.outputs import check_writable
+    from zcam.rig.storage.output_folders import check_writable
 
     if out.is_dir():
         raise InputError(f"--out {out}: expected a calibration file name, got a folder")

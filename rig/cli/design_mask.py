@@ -93,7 +93,7 @@ def _print_summary(report: dict[str, Any], folder: Path) -> None:
 
 
 def _command(args: argparse.Namespace) -> int:
-    from zcam.rig.storage.outputs import check_output_folder
+    from zcam.rig.storage.output_folders import check_output_folder
 
     out = check_output_folder(
         args.out, option="--out", overwrite=args.overwrite, resume=args.resume

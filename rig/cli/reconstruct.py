@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from zcam.config.errors import InputError
-from zcam.rig.storage.outputs import check_output_folder
+from zcam.rig.storage.output_folders import check_output_folder
 
 if TYPE_CHECKING:
     from zcam.config.recon import ReconOptions

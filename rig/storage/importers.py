@@ -21,7 +21,7 @@ one column (gap in mm); a folder's CSV has two (file name relative to the folder
 A folder's CSV names files inside that folder only: an absolute path, a `..` or a link that
 leads outside it is refused before any file is read.
 
-Sizes are checked before anything is allocated (`zcam.rig.storage.limits`): what a TIFF's page
+Sizes are checked before anything is allocated (`zcam.rig.storage.memory_budget`): what a TIFF's page
 headers, an npz member's .npy header and zip entry, or a PNG's IHDR claim is compared with the
 memory budget, and a larger claim is refused naming the file.
 
@@ -56,7 +56,7 @@ import tifffile
 
 from zcam.config.errors import InputError
 from zcam.config.names import option, setting
-from zcam.rig.storage.limits import check_claim, memory_budget_bytes
+from zcam.rig.storage.memory_budget import check_claim, memory_budget_bytes
 
 TIFF_SUFFIXES = (".tif", ".tiff")
 FRAME_SUFFIXES = (*TIFF_SUFFIXES, ".png")

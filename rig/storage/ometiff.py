@@ -31,7 +31,7 @@ import numpy as np
 import tifffile
 
 from zcam.config.errors import InputError
-from zcam.rig.storage.outputs import check_writable
+from zcam.rig.storage.output_folders import check_writable
 from zcam.rig.storage.runs import open_run
 from zcam.rig.storage.volumes import cartesian_axes_records, open_volume
 

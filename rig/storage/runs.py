@@ -88,8 +88,8 @@ from zcam.config.profile import Profile, validate_profile
 from zcam.rig.errors import DamagedRun, InvalidFrame, StorageError
 from zcam.rig.plan import CheckedPlan, Event
 from zcam.rig.storage.folder import LOCK_NAME, Folder, lock_held, refuse_links
-from zcam.rig.storage.limits import check_claim
-from zcam.rig.storage.outputs import remove_stale_staging, staging_name
+from zcam.rig.storage.memory_budget import check_claim
+from zcam.rig.storage.output_folders import remove_stale_staging, staging_name
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ dimension names are those axes' names; the group is an OME-Zarr 0.5 image whose 
 readers (napari-ome-zarr; ome-zarr-models validates it) place the volume in millimetres. The
 folder is written under a temporary name and renamed when complete, so a failure never leaves a
 half-written OUT; an existing OUT is refused, or with `overwrite` replaced only once the new one
-is complete (`rig.storage.outputs`), so a failure or an interrupt mid-way leaves the old volume
+is complete (`rig.storage.output_folders`), so a failure or an interrupt mid-way leaves the old volume
 as it was.
 
 summary.json names the run and the calibration it came from (`run`, `calibration`) relative to
@@ -43,7 +43,7 @@ import zarr
 from zcam.config.arguments import as_path
 from zcam.config.errors import InputError
 from zcam.recon.grids import Axis, SceneGrid
-from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
+from zcam.rig.storage.output_folders import check_output_folder, move_into_place, staging_folder
 from zcam.rig.storage.volume_figures import AxesMm, write_projections, write_slices
 
 SUMMARY_SCHEMA_VERSION = 2

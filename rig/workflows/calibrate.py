@@ -47,7 +47,7 @@ from zcam.config.profile import Profile
 from zcam.config.sim import PointsScene
 from zcam.recon.masks import Mask, mask_from_settings
 from zcam.rig.engine import RunState
-from zcam.rig.storage.outputs import check_output_folder, move_into_place, staging_folder
+from zcam.rig.storage.output_folders import check_output_folder, move_into_place, staging_folder
 from zcam.rig.storage.runs import Run, open_run
 from zcam.rig.workflows.acquire import ProfileSource, as_profile, run_acquisition, stopped_error
 
@@ -335,7 +335,7 @@ def write_report(calibration: Calibration, folder: str | Path, overwrite: bool =
 
     For a measured calibration the report also shows the worst-fitting frames of its run
     against the fitted template (the run named in the calibration's inputs). The folder is
-    built under a temporary sibling name and moved into place (`rig.storage.outputs`), so a
+    built under a temporary sibling name and moved into place (`rig.storage.output_folders`), so a
     failure leaves no half report; an existing folder is refused unless `overwrite`, which
     replaces it whole once the new one is complete.
     """

@@ -3,7 +3,7 @@
 The rig comes from a profile (its sensor, its plan's gaps, its recon depths, and its mask's
 pitch and cell count as the design's defaults) or from its numbers (`DesignSettings`); the
 search is `zcam.recon.mask_design.search` on the cost of `zcam.recon.analysis.design_cost`
-(DESIGN.md §3). The output folder, OUT, appears whole (`rig.storage.outputs`) and holds:
+(DESIGN.md §3). The output folder, OUT, appears whole (`rig.storage.output_folders`) and holds:
 
 - cells.npy (float64, rows ↔ y, columns ↔ x, 1 open) and cells.png (1 pixel per cell, 8-bit,
   255 open; 16-bit for a grey design), as `recon.masks` reads them;
@@ -50,7 +50,7 @@ from zcam.recon.analysis import design_cost
 from zcam.recon.grids import KernelGrid, MeasurementGrid, SceneGrid
 from zcam.recon.mask_design import SearchState, SearchTask
 from zcam.recon.masks import Mask, mask_from_name, mask_from_settings, mura_cells, random_cells
-from zcam.rig.storage.outputs import check_output_folder, move_into_place
+from zcam.rig.storage.output_folders import check_output_folder, move_into_place
 
 logger = logging.getLogger(__name__)
 

@@ -3,7 +3,7 @@
 What the command does, for its user: where each value comes from (first found wins: the
 options, then the source, then an explicitly given profile, never the default profile's pitch
 or mask), how the stored frames are oriented, their stage read-backs, and that nothing is left
-half-written, is written once, in `zcam import --help` (the docstring of `zcam.rig.cli.importing`).
+half-written, is written once, in `zcam import --help` (the docstring of `zcam.rig.cli.import_stack`).
 This module implements it: `import_stack` is the Python API, `import_request` the work.
 
 A source that lacks gaps, a pixel pitch or a mask with nothing given in their place is refused
@@ -36,8 +36,8 @@ from zcam.recon.masks import DEFAULT_PITCH_MM, mask_from_settings, read_mask_ima
 from zcam.rig.plan import CheckedPlan, expand_plan
 from zcam.rig.storage import importers
 from zcam.rig.storage.importers import SourceFormat, SourceStack
-from zcam.rig.storage.limits import check_claim
-from zcam.rig.storage.outputs import check_writable
+from zcam.rig.storage.memory_budget import check_claim
+from zcam.rig.storage.output_folders import check_writable
 from zcam.rig.storage.runs import Run, RunWriter, now_iso, open_run
 
 DEFAULT_PROFILE = "sim"
