@@ -7,13 +7,19 @@ line's flags (`zcam reconstruct`: `--iters` is `iterations`, `--bin` `binning`, 
 `roi_px`, `--lambda` `lambda_rel`) and each task of a sweep are checked into once; an option
 left None takes the run profile's `[recon]` value (`ReconOptions.resolved`).
 
-`lambda_rel` is relative to the data (recon.solvers states the convention): for FISTA-L1 and TV,
-λ = lambda_rel · ‖Aᵀi‖∞ with A normalized to ‖A‖ = 1; for Tikhonov, λ = lambda_rel · ‖A‖². So
-one value works across exposures and operator scalings. Left unset, it is the solver's default
-(`default_lambda_rel`), measured on the paper's Fig. 5 experiment: FISTA localizes every point
-from 0.1× to 3× its 0.003 (tests/test_paper_fig5.py); Tikhonov does at 0.003 too; TV at 0.003
-blurs the balls laterally by up to 1.4 voxels and localizes them at 3e-4 and 3e-5, so its
-default is 3e-4.
+`solver` names a solver of recon's registry (`recon.registry`, the one place that maps a name
+to a solver): config does not import recon, so here a name is checked for its shape alone
+(`SolverName`), and the registry refuses an unknown one, listing the registered ones, before
+any work. The default is `sparsa`, non-negative L1 (`DEFAULT_SOLVER`).
+
+`lambda_rel` is relative to the data (recon.solvers states the convention): for the L1 and TV
+solvers, λ = lambda_rel · ‖Aᵀi‖∞ with A normalized to ‖A‖ = 1; for Tikhonov,
+λ = lambda_rel · ‖A‖². So one value works across exposures and operator scalings. Left unset,
+it is the solver's default (its registry entry, `recon.registry.default_lambda_rel`), measured
+on the paper's Fig. 5 experiment: L1 localizes every point from 0.1× to 3× its 0.003
+(tests/test_paper_fig5.py); Tikhonov does at 0.003 too; TV at 0.003 blurs the balls laterally
+by up to 1.4 voxels and localizes them at 3e-4 and 3e-5, so its default is 3e-4. `"auto"`
+(`AUTO`) chooses λ from the data as the reconstruction runs (`recon.regularization_choice`).
 
 `iterations` is a budget; `tol` stops sooner, when the objective changes by at most `tol`
 relative over an iteration (recon.solvers), 0 to always run the budget. `bin` averages n × n
@@ -29,50 +35,55 @@ mask it is built from, `planes` the frames it uses (recon.reconstruct.plan_probl
 
 from __future__ import annotations
 
+import math
+import re
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, Field, model_validator
+from pydantic import AfterValidator, Field, PlainValidator, model_validator
 
 from zcam.config.arguments import Arguments
 from zcam.config.base import (
     MAX_LENGTH_MM,
     NonNegativeFloat,
     NonNegativeInt,
-    PositiveFloat,
     PositiveInt,
     PositiveLength,
     Settings,
     Text,
 )
 
-DEFAULT_LAMBDA_REL = {"tikhonov": 0.003, "fista": 0.003, "tv": 0.0003}
+DEFAULT_SOLVER = "sparsa"
 DEFAULT_TOL = 0.0
+AUTO = "auto"
+"""`lambda_rel = "auto"`: λ chosen from the data (module docstring)."""
+SOLVER_NAME = re.compile(r"[a-z][a-z0-9_-]*")
+LAMBDA_REL_FORMS = "a finite number > 0 or 'auto'"
 
 
-def solver_names() -> tuple[str, ...]:
-    """The solvers a profile's `solver` or a reconstruction's option may name."""
-    return tuple(DEFAULT_LAMBDA_REL)
-
-
-def default_lambda_rel(solver: str) -> float:
-    """The λ_rel `solver` takes when none is given (module docstring)."""
-    return DEFAULT_LAMBDA_REL[solver]
-
-
-def _known_solver(name: str) -> str:
-    if name not in solver_names():
-        raise ValueError(f"expected {solver_choices()}, got {name!r}")
+def _solver_name(name: str) -> str:
+    if SOLVER_NAME.fullmatch(name) is None:
+        raise ValueError(
+            "expected a solver's name: lower-case letters, digits, '-' and '_' "
+            "(recon.registry lists the solvers)"
+        )
     return name
 
 
-def solver_choices() -> str:
-    """The solver names as a message lists them: 'tikhonov', 'fista' or 'tv'."""
-    *first, last = (repr(name) for name in solver_names())
-    return f"{', '.join(first)} or {last}" if first else last
+def _lambda_rel(value: Any) -> float | str:
+    """`value` as a λ_rel: "auto", or a number (not a bool, not a string) finite and > 0."""
+    if value == AUTO:
+        return AUTO
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if not (number and math.isfinite(value) and value > 0):
+        raise ValueError(f"expected {LAMBDA_REL_FORMS}")
+    return float(value)
 
 
-SolverName = Annotated[Text, AfterValidator(_known_solver)]
-"""The name of a solver (`solver_names`)."""
+SolverName = Annotated[Text, AfterValidator(_solver_name)]
+"""The name a registered solver could have (`recon.registry` checks that one is)."""
+LambdaRel = Annotated[float | str, PlainValidator(_lambda_rel)]
+"""λ_rel: a finite number > 0, or "auto" (module docstring); one message for either form."""
 RegionPx = tuple[NonNegativeInt, NonNegativeInt, PositiveInt, PositiveInt]
 """(x, y, width, height) in pixels of the full frame."""
 SceneMarginSetting = Literal["auto", "full"] | NonNegativeInt
@@ -84,21 +95,13 @@ class ReconSettings(Settings):
 
     depth_near_mm: PositiveLength = 5.0
     depth_far_mm: PositiveLength = 10.0
-    solver: SolverName = "fista"
-    lambda_rel: PositiveFloat | None = None
+    solver: SolverName = DEFAULT_SOLVER
+    lambda_rel: LambdaRel | None = None
     iterations: PositiveInt = 50
     tol: NonNegativeFloat = DEFAULT_TOL
     bin: PositiveInt = 1
     roi: RegionPx | None = None
     scene_margin: SceneMarginSetting = "auto"
-
-    def lambda_for(self, solver: str | None = None) -> float:
-        """The profile's `lambda_rel`, or the default of `solver` (the profile's solver if None)."""
-        return (
-            self.lambda_rel
-            if self.lambda_rel is not None
-            else default_lambda_rel(solver or self.solver)
-        )
 
     @model_validator(mode="after")
     def _depth_range(self) -> ReconSettings:
@@ -118,10 +121,12 @@ class ReconOptions(Arguments):
     """One reconstruction's options, checked before any work (`ReconOptions.checked(**options)`,
     one `InputError` line per wrong option, naming it as its reader knows it: `binning` to a
     Python caller, `--bin` on the command line). An option not given takes the run profile's
-    `[recon]` value (`resolved`); `lambda_rel` None is the solver's default."""
+    `[recon]` value (`resolved`); `lambda_rel` None is the solver's default. The solver's name
+    is checked for its shape here and against recon's registry by the reconstruction (module
+    docstring)."""
 
     solver: SolverName = PROFILE_DEFAULTS.solver
-    lambda_rel: PositiveFloat | None = None
+    lambda_rel: LambdaRel | None = None
     iterations: PositiveInt = PROFILE_DEFAULTS.iterations
     tol: NonNegativeFloat = PROFILE_DEFAULTS.tol
     model: Literal["sensor", "resampled"] = "sensor"
@@ -154,9 +159,12 @@ class ReconOptions(Arguments):
             raise ValueError(f"depth_range_mm: expected 0 < near < far, got {near} {far}")
         return self
 
-    def resolved(self, defaults: ReconSettings) -> ReconOptions:
+    def resolved(
+        self, defaults: ReconSettings, default_lambda_rel: Callable[[str], float]
+    ) -> ReconOptions:
         """These options, each one not given taken from `defaults` (a run profile's `[recon]`
-        block), and `lambda_rel` from the solver's default when neither gives one."""
+        block), and `lambda_rel` from the solver's default (`default_lambda_rel(solver)`,
+        recon's registry) when neither gives one."""
         profile = {
             "solver": defaults.solver,
             "lambda_rel": defaults.lambda_rel,

@@ -178,11 +178,19 @@ def test_open_volume_names_a_folder_that_is_not_one(tmp_path):
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"solver": "admm"}, "solver: expected 'tikhonov', 'fista' or 'tv', got 'admm'"),
+        (
+            {"solver": "lsqr"},
+            "solver: expected one of 'tikhonov', 'fista', 'tv', 'sparsa', 'admm', 'admm-tv', "
+            "'admm-tikhonov', got 'lsqr'",
+        ),
+        ({"solver": "FISTA"}, "solver: expected a solver's name: lower-case letters, digits"),
         ({"iterations": 0}, "iterations: expected greater than 0, got 0"),
         ({"iterations": 2.5}, "iterations: expected an integer, got 2.5"),
-        ({"lambda_rel": float("nan")}, "lambda_rel: expected a finite number, got nan"),
-        ({"lambda_rel": "0.01"}, "lambda_rel: expected a number, got '0.01'"),
+        (
+            {"lambda_rel": float("nan")},
+            "lambda_rel: expected a finite number > 0 or 'auto', got nan",
+        ),
+        ({"lambda_rel": "0.01"}, "lambda_rel: expected a finite number > 0 or 'auto', got '0.01'"),
         ({"model": "exact"}, "model: expected 'sensor' or 'resampled', got 'exact'"),
         ({"kernel": "measured"}, "kernel: expected 'mask' or 'psf', got 'measured'"),
         ({"depth_range_mm": (10.0, 5.0)}, "depth_range_mm: expected 0 < near < far, got 10.0 5.0"),

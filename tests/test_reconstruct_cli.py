@@ -16,10 +16,11 @@ import scipy.fft
 import zarr
 
 from zcam.config.errors import InputError
-from zcam.config.recon import ReconOptions, solver_choices
+from zcam.config.recon import ReconOptions
 from zcam.recon.evaluate import locate_points
 from zcam.recon.grids import Axis, SceneGrid, inverse_gaps_mm
 from zcam.recon.masks import mask_from_name
+from zcam.recon.registry import default_lambda_rel, solver_choices
 from zcam.rig.cli import main as zcam
 from zcam.rig.storage.runs import open_run
 from zcam.rig.workflows import reconstruct as workflow
@@ -148,8 +149,8 @@ def test_static_sensor_uses_one_frame_and_the_sensor_model_runs(stack, capsys):
     ("extra", "message"),
     [
         (["--iters", "0"], "--iters: expected greater than 0, got 0"),
-        (["--lambda", "-1"], "--lambda: expected greater than 0, got -1.0"),
-        (["--lambda", "nan"], "--lambda: expected a finite number, got nan"),
+        (["--lambda", "-1"], "--lambda: expected a finite number > 0 or 'auto', got -1.0"),
+        (["--lambda", "nan"], "--lambda: expected a finite number > 0 or 'auto', got nan"),
         (["--planes", "99"], "planes: expected indices in 0…11"),
         (["--planes", "near"], "planes: expected all, farthest or indices"),
         (["--kernel", "psf"], "the psf kernel needs a measured calibration"),
@@ -161,9 +162,11 @@ def test_static_sensor_uses_one_frame_and_the_sensor_model_runs(stack, capsys):
             ["--solver", "fista,lsqr"],
             f"--solver: expected {solver_choices()}, got 'lsqr'",
         ),
+        (["--solver", "FISTA"], "--solver: expected a solver's name: lower-case letters"),
         (["--roi", "-1", "0", "8", "8"], "--roi: expected (x, y, width, height) in whole pixels"),
         (["--depth-range-mm", "25", "10"], "--depth-range-mm: expected 0 < near < far"),
-        (["--lambda", "0.01,x"], "--lambda: expected numbers separated by commas"),
+        (["--lambda", "0.01,x"], "--lambda: expected numbers (or auto) separated by commas"),
+        (["--lambda", "auto,-1"], "--lambda: expected a finite number > 0 or 'auto', got -1.0"),
     ],
 )
 def test_bad_options_exit_2_with_one_line_and_no_output(stack, capsys, extra, message):
@@ -195,12 +198,17 @@ def test_the_command_line_parses_into_the_options_the_api_and_the_sweep_check():
     sweep = sweep_options(ReconOptions.from_keywords(scene_margin=0, **common), settings)
     assert parsed == api == sweep
     profile = ReconSettings(solver="fista", iterations=30, bin=3, tol=0.5, depth_far_mm=12.0)
-    resolved = parsed[0].resolved(profile)
+    resolved = parsed[0].resolved(profile, default_lambda_rel)
     assert (resolved.solver, resolved.lambda_rel, resolved.iterations) == ("tv", 0.01, 7)
     assert (resolved.binning, resolved.depth_range_mm, resolved.tol) == (2, (6.0, 9.0), 0.5)
-    defaults = ReconOptions().resolved(profile)
+    defaults = ReconOptions().resolved(profile, default_lambda_rel)
     assert (defaults.solver, defaults.lambda_rel, defaults.binning) == ("fista", 0.003, 3)
     assert defaults.depth_range_mm == (5.0, 12.0) and defaults.roi_px is None
+    assert ReconOptions().resolved(ReconSettings(), default_lambda_rel).solver == "sparsa"
+    auto = parse_options(build_parser().parse_args([*argv[:5], "--lambda", "auto,0.01"]))
+    assert [options.lambda_rel for options in auto] == ["auto", 0.01]
+    from_profile = ReconOptions().resolved(ReconSettings(lambda_rel="auto"), default_lambda_rel)
+    assert from_profile.lambda_rel == "auto"  # kept, not replaced by the solver's default
     with pytest.raises(InputError, match=r"^binning: expected greater than 0, got 0$"):
         ReconOptions.from_keywords(binning=0)
     with command_line_names(FLAGS), pytest.raises(InputError, match=r"^--bin: expected greater"):
@@ -281,8 +289,11 @@ def test_tol_stops_on_the_relative_objective_change(stack, capsys):
 
 @pytest.mark.slow
 def test_binning_is_a_sensor_of_twice_the_pitch(stack, tmp_path, capsys):
-    """--bin 2 against the same scene rendered onto a 24 × 32 sensor of 0.1 mm pixels."""
-    assert reconstruct(stack, "binned", "--bin", "2", "--iters", "30", "--json") == 0
+    """--bin 2 against the same scene rendered onto a 24 × 32 sensor of 0.1 mm pixels (FISTA,
+    whose fixed steps make the volume a smooth function of the data: SpaRSA's accepted steps
+    amplify the renders' rounding to 1.6e-4 in 30 iterations)."""
+    argv = ("--bin", "2", "--iters", "30", "--solver", "fista", "--json")
+    assert reconstruct(stack, "binned", *argv) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["bin"] == 2 and printed["pixel_pitch_mm"] == pytest.approx(2 * PITCH_MM)
     binned, grid = read_model(stack / "binned")
@@ -313,6 +324,8 @@ def test_binning_is_a_sensor_of_twice_the_pitch(stack, tmp_path, capsys):
         "25",
         "--iters",
         "30",
+        "--solver",
+        "fista",
     ]
     assert zcam([str(a) for a in argv]) == 0
     direct, direct_grid = read_model(tmp_path / "direct")

@@ -1,18 +1,20 @@
 """`zcam reconstruct RUN [RUN …] --calibration C --out DIR`: runs and a calibration to 3D volumes.
 
     zcam reconstruct RUN --calibration calibration.json --out VOLUME
-        [--solver tikhonov|fista|tv] [--lambda X] [--iters N] [--tol T]
+        [--solver NAME] [--lambda X|auto] [--iters N] [--tol T]
         [--planes all|farthest|i,j,k] [--depth-range-mm A B] [--model sensor|resampled]
         [--kernel mask|psf] [--bin N] [--roi X Y W H] [--scene-margin auto|full|N]
         [--overwrite] [--dry-run] [--json]
     zcam reconstruct RUN [RUN …] --calibration C --out DIR --lambda-rel 0.001,0.003,0.01
-        [--solver fista,tikhonov] [--model sensor,resampled] [--scheduler tcp://host:8786]
+        [--solver sparsa,tikhonov] [--model sensor,resampled] [--scheduler tcp://host:8786]
         [--resume]
 
 The frames' true gaps and drifts come from the calibration, evaluated at each frame's stage
 read-back; dark frames are averaged and subtracted. Defaults (solver, λ, iterations, tolerance,
 depth range, binning, region of interest, scene margin) come from the run's profile `[recon]`
-block. `--kernel psf` builds the kernel from the calibration's own point-source run, which
+block. `--solver` names a solver of recon's registry (an unknown name is refused listing the
+registered ones); `--lambda auto` chooses λ from the data (the discrepancy principle where the
+run knows its noise, else GCV; the volume's lambda.png shows the curve). `--kernel psf` builds the kernel from the calibration's own point-source run, which
 captures diffraction and fabrication errors that the ideal mask misses. `--planes` reconstructs
 from a subset of the frames, as a static sensor would see them. VOLUME holds volume.zarr
 (napari opens it), projections.png, slices.png and summary.json.
@@ -58,17 +60,21 @@ SCENE_MARGIN_HELP = (
 )
 
 
-def _floats(option: str, text: str | None) -> list[float | None]:
-    """A comma list of numbers (checked by the options model), or [None] for no flag."""
+def _lambdas(option: str, text: str | None) -> list[float | str | None]:
+    """A comma list of numbers or `auto` (checked by the options model), or [None] for no
+    flag."""
     if text is None:
         return [None]
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        values = []
+    values: list[float | str | None] = []
+    for item in (v.strip() for v in text.split(",") if v.strip()):
+        try:
+            values.append(item if item == "auto" else float(item))
+        except ValueError:
+            values = []
+            break
     if not values:
-        raise InputError(f"{option}: expected numbers separated by commas, got {text!r}")
-    return list(values)
+        raise InputError(f"{option}: expected numbers (or auto) separated by commas, got {text!r}")
+    return values
 
 
 def _names(option: str, text: str | None) -> list[str | None]:
@@ -133,7 +139,8 @@ def check_paths(args: argparse.Namespace) -> None:
 
 def parse_options(args: argparse.Namespace) -> list[ReconOptions]:
     """The options of every setting the flags name (a comma list in --solver, --lambda or
-    --model makes several), parsed into the options model, which checks them."""
+    --model makes several), parsed into the options model, which checks them (and each solver
+    named against recon's registry)."""
     from zcam.config.recon import ReconOptions
     from zcam.rig.workflows.sweep import sweep_options
 
@@ -151,7 +158,7 @@ def parse_options(args: argparse.Namespace) -> list[ReconOptions]:
         {"solver": solver, "lambda_rel": lam, "model": model}
         for model in _names("--model", args.model)
         for solver in _names("--solver", args.solver)
-        for lam in _floats("--lambda", args.lambda_rel)
+        for lam in _lambdas("--lambda", args.lambda_rel)
     ]
     return sweep_options(common, settings)
 
@@ -265,15 +272,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--solver",
-        help="tikhonov, fista or tv, or a comma list for a sweep (default: recon.solver)",
+        help="a registered solver (an unknown name lists them; the README says which suits which "
+        "scene), or a comma list for a sweep (default: recon.solver, sparsa: non-negative L1)",
     )
     parser.add_argument(
         "--lambda",
         "--lambda-rel",
         dest="lambda_rel",
-        help="regularization relative to the data (‖Aᵀi‖∞ with ‖A‖ = 1; ‖A‖² for Tikhonov), or a "
-        "comma list for a sweep; default: recon.lambda_rel, else 0.003 (fista, tikhonov) or 3e-4 "
-        "(tv)",
+        help="regularization relative to the data (‖Aᵀi‖∞ with ‖A‖ = 1; ‖A‖² for Tikhonov), auto "
+        "(chosen from the data: the discrepancy principle where the run knows its noise, else "
+        "GCV), or a comma list for a sweep; default: recon.lambda_rel, else the solver's (0.003 "
+        "for L1 and Tikhonov, 3e-4 for TV)",
     )
     parser.add_argument("--iters", type=int, help="iteration budget (default: recon.iterations)")
     parser.add_argument(

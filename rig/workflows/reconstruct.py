@@ -18,8 +18,13 @@ Before any frame is read, `prepare` resolves the options (a `config.recon.ReconO
 the profile's `[recon]` supplies what is not given), applies the binning and region of interest
 (`recon.resample.SensorWindow`: the model uses the binned pitch) and plans the problem; its
 `estimate` gives the peak memory and time, which `reconstruct` logs and checks against the
-memory available (`check_memory` refuses with one line naming a binning that fits). `execute`
-then runs it. The Cartesian volume is resampled a few depth planes at a time, after the operator
+memory available (`check_memory` refuses with one line naming a binning that fits). The solver
+is looked up in recon's registry (`recon.registry`) as the options are resolved, before any
+frame is read: an unknown name is refused in one line listing the registered ones. `execute`
+then runs it. With `lambda_rel="auto"` λ is chosen from the data as it runs
+(`recon.regularization_choice`), with the noise the run knows (`frame_noise`: the simulated
+camera's model, or its dark frames; GCV where it knows none); the summary's `lambda_choice`
+records the rule, λ and the curve (lambda.png draws it). The Cartesian volume is resampled a few depth planes at a time, after the operator
 and the solver's buffers are gone.
 
 A calibration belongs to its mask: one fitted on another mask than the run's is refused, naming
@@ -52,10 +57,11 @@ import numpy as np
 
 from zcam.calib.record import Calibration, check_fitted_mask
 from zcam.config.arguments import checked_bool
+from zcam.config.camera import SimCamera
 from zcam.config.errors import InputError
 from zcam.config.names import option, setting
 from zcam.config.profile import Profile
-from zcam.config.recon import ReconOptions
+from zcam.config.recon import AUTO, ReconOptions
 from zcam.config.sim import PointsScene, SpheresScene
 from zcam.recon.grids import SceneGrid
 from zcam.recon.kernel import separable_terms
@@ -76,6 +82,8 @@ from zcam.recon.reconstruct import (
     solve_problem,
     window_geometry,
 )
+from zcam.recon.registry import default_lambda_rel, solver_spec
+from zcam.recon.regularization_choice import iterations_budget, noise_energy
 from zcam.recon.resample import SensorWindow
 from zcam.recon.scene import cartesian_axes, to_cartesian
 from zcam.rig.storage.runs import Run, open_run
@@ -231,10 +239,16 @@ class ReconstructionSetup:
     """What `prepare` warned about, which the volume's summary also records."""
 
     @property
-    def lambda_rel(self) -> float:
-        """λ_rel: the option's, else the profile's, else the solver's default."""
+    def lambda_rel(self) -> float | str:
+        """λ_rel: the option's, else the profile's, else the solver's default; or "auto"
+        (chosen from the data as the reconstruction runs)."""
         assert self.options.lambda_rel is not None, "prepare resolves it"
         return self.options.lambda_rel
+
+    @property
+    def auto_lambda(self) -> bool:
+        """λ is chosen from the data (`lambda_rel` "auto")."""
+        return self.options.lambda_rel == AUTO
 
     def summary(self) -> dict[str, Any]:
         """The options and the estimate, as `--dry-run` prints them."""
@@ -285,15 +299,16 @@ def frame_shape(run: Run) -> tuple[int, int]:
     return int(rows), int(cols)
 
 
-def _load_bytes(run: Run, window: SensorWindow) -> int:
+def _load_bytes(run: Run, window: SensorWindow, noise: bool = False) -> int:
     """What `run_frames` and the window hold at once: the stored stack, its float32 copy and
-    the binned copy (or the darks being averaged)."""
+    the binned copy (or the darks being averaged); with `noise` (λ chosen from the data), the
+    frames' noise variance and a draw of it too."""
     n_frames = len(run.frame_entries)
     shape = frame_shape(run)
     pixels = n_frames * math.prod(shape)
     stored = pixels * np.dtype(run.frames.dtype).itemsize
     binned = 0 if window.is_identity else n_frames * math.prod(window.shape(shape)) * 4
-    return pixels * 4 + max(stored, binned)
+    return pixels * 4 * (3 if noise else 1) + max(stored, binned)
 
 
 @functools.cache
@@ -311,12 +326,14 @@ def prepare(
     allow_damaged: bool = False,
 ) -> ReconstructionSetup:
     """Resolve a reconstruction's options (checked: `ReconOptions.checked`; default: all left
-    to the profile) against the run's profile and plan it; no frames are read. `allow_damaged`
-    as `reconstruct`'s."""
-    run = as_run(run).verified(allow_damaged)
+    to the profile) against the run's profile and recon's solver registry, and plan it; no
+    frames are read. `allow_damaged` as `reconstruct`'s."""
+    opened = as_run(run)
+    resolved = resolve_options(opened, options or ReconOptions())
+    run = opened.verified(allow_damaged)
     warn_saturated(run)
     calibration, calibration_path = as_calibration(calibration)
-    resolved = (options or ReconOptions()).resolved(run.profile.recon)
+    auto = resolved.lambda_rel == AUTO
     near, far = resolved.depth_range_mm
     window = SensorWindow(resolved.binning, resolved.roi_px)
     check_fitted_mask(calibration, run_mask(run), str(run.path), _named(calibration_path))
@@ -341,11 +358,12 @@ def prepare(
     estimate = estimate_resources(
         plan,
         solver=resolved.solver,
-        iterations=resolved.iterations,
+        iterations=iterations_budget(resolved.iterations) if auto else resolved.iterations,
         rates=_rates(plan.fft_shape),
         baseline_bytes=resident_bytes(),
-        load_bytes=_load_bytes(run, window),
+        load_bytes=_load_bytes(run, window, auto),
         separable_mask=separable_terms(mask) is not None,
+        lambda_path=auto,
     )
     return ReconstructionSetup(
         run=run,
@@ -359,6 +377,31 @@ def prepare(
         estimate=estimate,
         warnings=[] if note is None else [note],
     )
+
+
+def known_solver(options: ReconOptions) -> ReconOptions:
+    """`options`, with the solver they name (if any) looked up in recon's registry first: an
+    unknown one is refused in one line listing the registered ones, before any work."""
+    if "solver" in options.model_fields_set:
+        solver_spec(options.solver)
+    return options
+
+
+def resolve_options(run: Run, options: ReconOptions) -> ReconOptions:
+    """`options` resolved against the run profile's `[recon]` block (`ReconOptions.resolved`),
+    with its solver looked up in recon's registry first: an unknown name is refused in one line
+    listing the registered ones, naming the option, or the profile's `recon.solver` when it
+    came from there; a solver that cannot solve the chosen model says which it solves."""
+    if "solver" in options.model_fields_set:
+        spec = solver_spec(options.solver)
+    else:
+        spec = solver_spec(run.profile.recon.solver, f"{run.path}: recon.solver")
+    if options.model not in spec.models:
+        raise InputError(
+            f"solver {spec.name}: solves the {' or '.join(spec.models)} model only, got model "
+            f"{options.model} ({setting('model', spec.models[0])})"
+        )
+    return options.resolved(run.profile.recon, default_lambda_rel)
 
 
 MAX_SUGGESTED_BIN = 16
@@ -394,14 +437,17 @@ def check_memory(setup: ReconstructionSetup, available_bytes: int | None = None)
             )
         except InputError:
             break
+        auto = setup.auto_lambda
+        iterations = setup.options.iterations
         estimate = estimate_resources(
             trial_plan,
             solver=setup.options.solver,
-            iterations=setup.options.iterations,
+            iterations=iterations_budget(iterations) if auto else iterations,
             rates=_rates(trial_plan.fft_shape),
             baseline_bytes=needed - max(setup.estimate.phases_bytes.values()),
-            load_bytes=_load_bytes(setup.run, window),
+            load_bytes=_load_bytes(setup.run, window, auto),
             separable_mask=separable_terms(setup.mask) is not None,
+            lambda_path=auto,
         )
         if estimate.peak_bytes <= free:
             advice = f"try {setting('binning', factor)}"
@@ -414,7 +460,7 @@ def reconstruct(
     calibration: Calibration | str | Path,
     *,
     solver: str | None = None,
-    lambda_rel: float | None = None,
+    lambda_rel: float | str | None = None,
     iterations: int | None = None,
     tol: float | None = None,
     model: str = ModelPath.SENSOR.value,
@@ -437,11 +483,18 @@ def reconstruct(
         A `Calibration` or its file (``calibration.json``); `Calibration.ideal`-style
         calibrations (exact gaps, no drift) work too.
     solver
-        ``"fista"`` (L1), ``"tikhonov"`` (CG) or ``"tv"`` (3D total variation). Default: the
-        run profile's ``recon.solver``.
+        A name of recon's solver registry (`zcam.recon.registry.solver_names()`): ``"sparsa"``
+        (non-negative L1, the fastest to its minimum), ``"fista"`` (L1), ``"tv"`` (3D total
+        variation), ``"tikhonov"`` (CG), ``"admm"``, ``"admm-tv"``, ``"admm-tikhonov"`` (ADMM,
+        resampled model), or one registered with `zcam.recon.registry.register_solver`.
+        Default: the run profile's ``recon.solver`` (``"sparsa"``).
     lambda_rel
         Regularization relative to the data (λ_abs = λ_rel·‖Aᵀi‖∞ with ‖A‖ = 1; ·‖A‖² for
-        Tikhonov). Default: ``recon.lambda_rel``, else 0.003 (fista, tikhonov) or 3e-4 (tv).
+        Tikhonov), or ``"auto"``: chosen from the data, by the discrepancy principle where the
+        run knows its noise (the simulated camera's model, or two or more dark frames), else by
+        GCV (`zcam.recon.regularization_choice`; the summary's ``lambda_choice`` and lambda.png
+        show the curve). Default: ``recon.lambda_rel``, else the solver's (0.003 for L1 and
+        Tikhonov, 3e-4 for TV).
     iterations
         The solver's iteration budget. Default: ``recon.iterations``.
     tol
@@ -486,18 +539,20 @@ def reconstruct(
     Raises `InputError` before anything large is allocated when the estimated peak memory
     exceeds the memory available ("needs 31 GB, 22 GB free: try --bin 2").
     """
-    options = ReconOptions.from_keywords(
-        solver=solver,
-        lambda_rel=lambda_rel,
-        iterations=iterations,
-        tol=tol,
-        model=model,
-        kernel=kernel,
-        planes=planes,
-        depth_range_mm=depth_range_mm,
-        binning=binning,
-        roi_px=roi_px,
-        scene_margin=scene_margin,
+    options = known_solver(
+        ReconOptions.from_keywords(
+            solver=solver,
+            lambda_rel=lambda_rel,
+            iterations=iterations,
+            tol=tol,
+            model=model,
+            kernel=kernel,
+            planes=planes,
+            depth_range_mm=depth_range_mm,
+            binning=binning,
+            roi_px=roi_px,
+            scene_margin=scene_margin,
+        )
     )
     progress = checked_bool("progress", progress)
     allow_damaged = checked_bool("allow_damaged", allow_damaged)
@@ -512,6 +567,40 @@ def load_frames(setup: ReconstructionSetup) -> np.ndarray:
     return setup.window.apply(run_frames(setup.run))
 
 
+QUANTIZATION_VARIANCE_ADU2 = 1.0 / 12.0
+
+
+def frame_noise(run: Run, frames: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """The per-pixel noise variance (ADU²) of the run's dark-subtracted full `frames`, and where
+    it came from; None where the run does not know it.
+
+    The simulated camera's model (the profile's `sim.noise` and camera gain g·adu_per_e ADU per
+    electron): read noise (g·read_noise_e)², quantization 1/12, shot noise g·signal, and the
+    mean dark's own noise (read and quantization over n_dark). Otherwise two or more dark
+    frames: their per-pixel variance (read noise and quantization, mean over the sensor), times
+    1 + 1/n_dark; without a gain the shot noise is not known and not counted."""
+    darks = run.completed("dark")
+    n_dark = 0 if darks is None else len(darks)
+    profile = run.profile
+    if isinstance(profile.camera, SimCamera) and profile.sim is not None:
+        noise = profile.sim.noise
+        full_scale = 2**profile.sensor.bit_depth - 1
+        adu_per_e = noise.adu_per_e or (full_scale - noise.dark_offset_adu) / noise.full_well_e
+        gain = profile.camera.gain * adu_per_e
+        floor = (gain * noise.read_noise_e) ** 2 if noise.read_noise else 0.0
+        floor += QUANTIZATION_VARIANCE_ADU2
+        floor *= 1.0 + (1.0 / n_dark if n_dark else 0.0)
+        variance = np.full(frames.shape, floor, dtype=np.float32)
+        if noise.shot_noise:
+            variance += gain * np.maximum(frames, 0.0)
+        return variance, "camera model (sim.noise, camera gain): read, quantization and shot noise"
+    if darks is not None and n_dark >= 2:
+        read = float(darks.astype(np.float32).var(axis=0, ddof=1).mean(dtype=np.float64))
+        variance = np.full(frames.shape, read * (1.0 + 1.0 / n_dark), dtype=np.float32)
+        return variance, f"{n_dark} dark frames: read noise (shot noise unknown without a gain)"
+    return None, "unknown: no camera model and fewer than two dark frames"
+
+
 def execute(
     setup: ReconstructionSetup,
     *,
@@ -523,7 +612,11 @@ def execute(
     and geometry (a sweep's worker keeps one), `workers` FFT threads (default: every core)."""
     start = time.perf_counter()
     run, plan, options = setup.run, setup.plan, setup.options
-    frames = load_frames(setup)
+    auto = setup.auto_lambda
+    raw = run_frames(run)
+    frames = setup.window.apply(raw)
+    variance, noise_source = frame_noise(run, raw) if auto else (None, "")
+    del raw
     near, far = options.depth_range_mm
     log.info(
         "%d frames of %d×%d (bin %d), %s model, %s kernel, depths %g–%g mm",
@@ -546,6 +639,12 @@ def execute(
         len(problem.planes),
         plan.n_frames,
     )
+    energy = None
+    if variance is not None:
+        data_of, window, geometry = problem.data_of, setup.window, setup.geometry
+        energy = noise_energy(variance, lambda noise: data_of(window.apply(noise), geometry))
+    del variance
+    solve_start = time.perf_counter()
     solution = solve_problem(
         problem,
         solver=options.solver,
@@ -554,9 +653,21 @@ def execute(
         tol=options.tol,
         progress=progress,
         rank=setup.estimate.deflation_rank or None,
+        noise=energy,
     )
-    result, scene, timings = solution.result, problem.scene, problem.timings_s
-    del problem, solution
+    result, chosen = solution.result, solution.lambda_choice
+    choice: dict[str, Any] | None = None
+    lambda_rel = float(chosen.lambda_rel if chosen is not None else setup.lambda_rel)
+    if chosen is not None:
+        choice = {
+            **chosen.to_dict(),
+            "noise_source": noise_source,
+            "path_s": time.perf_counter() - solve_start - result.elapsed_s,
+        }
+        log.info("λ_rel %.3g by %s (%s)", lambda_rel, chosen.rule, noise_source)
+    del solution
+    scene, timings = problem.scene, problem.timings_s
+    del problem
     log.info(
         "%s: %d iterations in %.1f s (%s)",
         options.solver,
@@ -567,12 +678,13 @@ def execute(
     cartesian, axes_mm = cartesian_volume(result.volume, scene)
     summary = {
         "title": (
-            f"{run.path.name}: {options.solver}, λ_rel {setup.lambda_rel:g}, {options.model} model"
+            f"{run.path.name}: {options.solver}, λ_rel {lambda_rel:.3g}"
+            f"{' (auto)' if auto else ''}, {options.model} model"
         ),
         "run": os.path.abspath(run.path),
         "calibration": os.path.abspath(setup.calibration_path) if setup.calibration_path else None,
         "solver": options.solver,
-        "lambda_rel": setup.lambda_rel,
+        "lambda_rel": lambda_rel,
         "lambda_abs": result.lambda_abs,
         "iterations": result.iterations,
         "tol": options.tol,
@@ -590,6 +702,7 @@ def execute(
         "scene_shape": list(scene.shape),
         "estimate": setup.estimate.to_dict(),
         "history": result.history,
+        **({"lambda_choice": choice} if choice is not None else {}),
         "timings_s": {
             **timings,
             "solver_s": result.elapsed_s,

@@ -72,6 +72,7 @@ from zcam.rig.workflows.reconstruct import (
     as_calibration,
     available_memory_bytes,
     execute,
+    known_solver,
     prepare,
 )
 
@@ -106,9 +107,10 @@ class SweepOutcome:
     index: dict[str, Any]
 
 
-def setting_name(solver: str, lambda_rel: float, model: str) -> str:
-    """The folder name of a setting: `fista-lambda0.003-sensor`."""
-    return f"{solver}-lambda{lambda_rel:g}-{model}"
+def setting_name(solver: str, lambda_rel: float | str, model: str) -> str:
+    """The folder name of a setting: `fista-lambda0.003-sensor` (`-lambdaauto-` for auto)."""
+    value = lambda_rel if isinstance(lambda_rel, str) else f"{lambda_rel:g}"
+    return f"{solver}-lambda{value}-{model}"
 
 
 def _dask() -> Any | None:
@@ -245,13 +247,13 @@ def reconstruct_many(
 
 def sweep_options(common: ReconOptions, settings: Sequence[dict[str, Any]]) -> list[ReconOptions]:
     """One task's options per setting (a dict of `SETTING_KEYS`, None not given) over `common`,
-    each checked (InputError naming the option)."""
+    each checked (InputError naming the option; a solver against recon's registry)."""
     choices = []
     for setting in settings:
         unknown = set(setting) - set(SETTING_KEYS)
         if unknown:
             raise InputError(f"settings: unknown keys {sorted(unknown)}; expected {SETTING_KEYS}")
-        choices.append(common.updated(**setting))
+        choices.append(known_solver(common.updated(**setting)))
     return choices
 
 
