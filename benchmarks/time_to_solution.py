@@ -30,7 +30,8 @@ Warm starts across a sweep's λ values (`--no-warm-starts` skips them): λ_rel 0
 solution, with the pairs to within 1e-3 of that λ's own minimum (a long run at each λ).
 Whether every ball is within 1 voxel laterally and 2 axially (`recon.evaluate.locate_points`,
 as tests/test_paper_fig5.py checks) at the default's first iterate within 1e-3 of the minimum.
-The 1-minute load average is printed before and after.
+The 1-minute load average is printed before and after. Each solve is announced on stderr as it
+starts (the default run takes over an hour on 2 loaded cores).
 """
 
 from __future__ import annotations
@@ -107,6 +108,13 @@ def solve(built, variant: str, penalty: str, iterations: int, level=None, **extr
     """Run a variant cold; stop at `level` if given. Returns (result, seconds per iteration
     from the start)."""
     name, options = VARIANTS[variant]
+    lambda_rel = extra.pop("lambda_rel", LAMBDA_REL[penalty])
+    print(
+        f"time_to_solution: {variant} ({penalty}, λ_rel {lambda_rel:g}), "
+        f"up to {iterations} iterations",
+        file=sys.stderr,
+        flush=True,
+    )
     cold(built.operator)
     stamps: list[float] = []
     start = time.perf_counter()
@@ -118,7 +126,7 @@ def solve(built, variant: str, penalty: str, iterations: int, level=None, **extr
     result = solver_spec(name).solve(
         built.operator,
         built.data,
-        lambda_rel=extra.pop("lambda_rel", LAMBDA_REL[penalty]),
+        lambda_rel=lambda_rel,
         max_iterations=iterations,
         tol=0.0,
         callback=record,
