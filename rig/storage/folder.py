@@ -220,11 +220,19 @@ class Folder:
             os.close(fd)
             os.close(folder)
 
-    def _replace(self, parts: Sequence[str], data: bytes | memoryview) -> None:
-        """Replace the member with a new file holding `data` (fsync'd, renamed over it)."""
+    def _replace(
+        self, parts: Sequence[str], data: bytes | memoryview, tmp: str | None = None
+    ) -> None:
+        """Replace the member with a new file holding `data` (fsync'd, renamed over it), written
+        first as `tmp` beside it (a name of its own unless given; a given one left by an earlier
+        crash is removed first)."""
         folder = self._folder(parts[:-1], make=False)
-        tmp = f".{parts[-1]}.{os.getpid()}-{time.monotonic_ns()}.tmp"
         try:
+            if tmp is None:
+                tmp = f".{parts[-1]}.{os.getpid()}-{time.monotonic_ns()}.tmp"
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp, dir_fd=folder)
             fd = os.open(
                 tmp,
                 os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC,
@@ -291,31 +299,7 @@ class Folder:
         atomically with `data` as JSON (see the module docstring)."""
         parts = (name,) if isinstance(name, str) else tuple(name)
         text = (json.dumps(data, indent=2) + "\n").encode("utf-8")
-        tmp, leaf = f".{parts[-1]}.tmp", parts[-1]
-        folder = self._folder(parts[:-1], make=False)
-        try:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp, dir_fd=folder)
-            fd = os.open(
-                tmp,
-                os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC,
-                0o644,
-                dir_fd=folder,
-            )
-            try:
-                try:
-                    write_all(fd, text)
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-                os.replace(tmp, leaf, src_dir_fd=folder, dst_dir_fd=folder)
-            except BaseException:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp, dir_fd=folder)
-                raise
-            os.fsync(folder)
-        finally:
-            os.close(folder)
+        self._replace(parts, text, tmp=f".{parts[-1]}.tmp")
 
     def lock(self) -> None:
         """Take the folder's exclusive lock (held until `close`); refuse a folder in use."""
