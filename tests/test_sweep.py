@@ -40,9 +40,9 @@ LAMBDAS = (0.001, 0.003, 0.01)
 OPTIONS = dict(iterations=25, depth_range_mm=(10.0, 25.0), scene_margin=0, model="resampled")
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("sweep")
+def write_runs(tmp: Path) -> Path:
+    """The two imported runs of `SCENES_MM` and their ideal calibration cal.json in `tmp`
+    (tests/test_sweep_stress.py sweeps them too)."""
     gaps = inverse_gaps_mm(5.0, 10.0, 12)
     renderer = Renderer(mask_from_name("mseq-2-5", 0.08), SensorGeometry((48, 64), PITCH_MM))
     for name, points in SCENES_MM.items():
@@ -58,6 +58,11 @@ def runs(tmp_path_factory):
     argv = ["-q", "calibrate", str(tmp / "run-a"), "--ideal", "--out", str(tmp / "cal.json")]
     assert zcam(argv) == 0
     return tmp
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    return write_runs(tmp_path_factory.mktemp("sweep"))
 
 
 def settings(lambdas=LAMBDAS):

@@ -29,48 +29,26 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_sweep import write_runs
 
-from zcam.recon.grids import inverse_gaps_mm
-from zcam.recon.masks import mask_from_name
-from zcam.rig.cli import main as zcam
 from zcam.rig.storage.volumes import open_volume
 from zcam.rig.workflows.sweep import NO_WORKER_S, reconstruct_many
-from zcam.sim.render import Renderer, SensorGeometry
-from zcam.sim.scenes import Scene
 
 pytestmark = [pytest.mark.stress, pytest.mark.slow]
 
 N_KILLS = 12
 GAP_S = (1.0, 4.0)
 BOUND_S = NO_WORKER_S + 240.0
-PITCH_MM = 0.05
-SCENES_MM = {
-    "run-a": np.array([[0.2, -0.1, 12.0], [-0.3, 0.2, 16.0], [0.1, 0.3, 20.0]]),
-    "run-b": np.array([[-0.2, 0.1, 14.0], [0.3, -0.2, 18.0], [0.0, 0.0, 22.0]]),
-}
 LAMBDAS = "0.001,0.003,0.01"
-OPTIONS = ["--iters", "60", "--depth-range-mm", "10", "25", "--scene-margin", "0"]
+ITERATIONS = 1000
+"""Long enough that the sweep outlives three kills on a quiet machine too."""
+OPTIONS = ["--iters", str(ITERATIONS), "--depth-range-mm", "10", "25", "--scene-margin", "0"]
 OPTIONS += ["--model", "resampled"]
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    tmp = tmp_path_factory.mktemp("sweep-stress")
-    gaps = inverse_gaps_mm(5.0, 10.0, 12)
-    renderer = Renderer(mask_from_name("mseq-2-5", 0.08), SensorGeometry((48, 64), PITCH_MM))
-    for name, points in SCENES_MM.items():
-        frames = np.stack([renderer.render(Scene(points, np.ones(3)), g) for g in gaps])
-        np.savez(
-            tmp / f"{name}.npz",
-            frames=frames.astype(np.float32),
-            gaps_mm=gaps,
-            pixel_pitch_mm=PITCH_MM,
-        )
-        argv = ["import", tmp / f"{name}.npz", "--out", tmp / name, "--mask", "mseq-2-5"]
-        assert zcam(["-q", *map(str, argv), "--mask-pitch-mm", "0.08"]) == 0
-    argv = ["-q", "calibrate", str(tmp / "run-a"), "--ideal", "--out", str(tmp / "cal.json")]
-    assert zcam(argv) == 0
-    return tmp
+    return write_runs(tmp_path_factory.mktemp("sweep-stress"))
 
 
 def _sweep(runs: Path, out: Path, *extra: str) -> subprocess.Popen[str]:
@@ -165,7 +143,7 @@ def test_a_sweep_whose_workers_keep_dying_ends_and_resume_finishes_it(
         settings=[{"lambda_rel": float(x)} for x in LAMBDAS.split(",")],
         use_dask=False,
         progress=False,
-        iterations=60,
+        iterations=ITERATIONS,
         depth_range_mm=(10.0, 25.0),
         scene_margin=0,
         model="resampled",
