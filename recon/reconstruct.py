@@ -823,7 +823,7 @@ def estimate_resources(
         operator_extra += 2 * measurement_n * FLOAT_BYTES
     memory = spec.memory
     rank = deflation_rank(plan, memory.scene) if spec.eigenpairs else 0
-    scene_buffers = memory.scene + rank + math.ceil(rank / 2) + int(lambda_path)
+    scene_buffers = memory.scene + rank + math.ceil(rank / 2) + int(rank > 0) + int(lambda_path)
     grid_bytes = memory.fft_real * lz * ly * lx * FLOAT_BYTES + memory.spectrum * spectrum_bytes
     frames_bytes = frames_n * FLOAT_BYTES
     data_bytes = data_n * FLOAT_BYTES

@@ -84,6 +84,12 @@ DEFLATED_GROWTH = 1.5
 MAX_BACKTRACKS = 60
 MAX_NEWTON_STEPS = 30
 MAX_NEWTON_HALVINGS = 8
+# The deflated prox's search for its root on the voxels that can be non-zero
+# (`DeflatedMetric.proximal_step`): the radius over the last root's ‖c‖, how many times a larger
+# set is tried before all voxels are, and the fraction (1/4) above which it takes all of them.
+CANDIDATE_MARGIN = 1.25
+MAX_RESTRICTIONS = 4
+GATHER_FRACTION = 4
 # The deflated step's rank k and the accuracy of its eigenvalues: they need not be exact, an
 # estimate from below only grows the metric (by DEFLATED_GROWTH) on the first iterations whose
 # sufficient-decrease test fails.
@@ -411,12 +417,17 @@ class StepRule(StrEnum):
     BACKTRACKING = "backtracking"
     """1/L from the Rayleigh quotient of Aᵀi, doubled while the sufficient decrease fails."""
     DEFLATED = "deflated"
-    """The metric H = a·I + b·v₁v₁ᵀ (a = 1.01·λ₂, a + b = 1.01·λ₁): step 1/λ₂ off the top
-    eigenvector v₁, 1/λ₁ along it; non-negative L1 only."""
+    """The metric H = a·I + V diag(b) Vᵀ of the top k eigenvectors (a = 1.01·λ_{k+1},
+    a + b_i = 1.01·λ_i; `DeflatedMetric`): step 1/λ_{k+1} off them, 1/λ_i along v_i;
+    non-negative L1 only."""
+
+
+NO_PROJECTION = np.zeros(0)
 
 
 class ScalarMetric:
-    """H = L·I: the plain proximal step x⁺ = prox_{λ/L}(y − ∇f(y)/L)."""
+    """H = L·I: the plain proximal step x⁺ = prox_{λ/L}(y − ∇f(y)/L). It has no subspace, so
+    its projections (`project`, the `along_*` arguments) are empty."""
 
     def __init__(self, lipschitz: float, prox: Prox) -> None:
         self.lipschitz, self.prox = lipschitz, prox
@@ -432,20 +443,52 @@ class ScalarMetric:
     def set_scale(self, scale: float) -> None:
         self.lipschitz = scale
 
-    def curvature(self, step: np.ndarray, step_image_sq: float) -> float:
+    def project(self, values: np.ndarray) -> np.ndarray:
+        return NO_PROJECTION
+
+    def curvature(
+        self, step: np.ndarray, step_image_sq: float, along_step: np.ndarray | None = None
+    ) -> float:
         """‖A s‖²/‖s‖² for a step s with ‖A s‖² = `step_image_sq` (Barzilai–Borwein)."""
         size = float(np.vdot(step, step))
         return step_image_sq / size if size > 0 else self.lipschitz
 
     def proximal_step(
-        self, y: np.ndarray, gradient: np.ndarray, weight: float, out: np.ndarray, _: np.ndarray
-    ) -> None:
+        self,
+        y: np.ndarray,
+        gradient: np.ndarray,
+        weight: float,
+        out: np.ndarray,
+        scratch: np.ndarray,
+        along_y: np.ndarray | None = None,
+    ) -> np.ndarray:
         np.multiply(gradient, -1.0 / self.lipschitz, out=out)
         out += y
         self.prox(out, weight / self.lipschitz)
+        return NO_PROJECTION
 
-    def inner(self, first: np.ndarray, second: np.ndarray) -> float:
+    def inner(
+        self,
+        first: np.ndarray,
+        second: np.ndarray,
+        along_first: np.ndarray | None = None,
+        along_second: np.ndarray | None = None,
+    ) -> float:
         return self.lipschitz * float(np.vdot(first, second))
+
+
+@dataclass
+class _Restriction:
+    """The voxels the deflated prox may make non-zero (`DeflatedMetric._restrict`): their
+    columns of V (k × n, a view when they are all the voxels) and their z₀."""
+
+    indices: np.ndarray | slice
+    vectors: np.ndarray
+    centre: np.ndarray
+
+    @property
+    def complete(self) -> bool:
+        return isinstance(self.indices, slice)
 
 
 class DeflatedMetric:
@@ -457,20 +500,32 @@ class DeflatedMetric:
     kernel is non-negative, so λ₁ (its mean) stands far above the rest and the spectrum falls
     steeply after it: λ₂/λ₁ = 0.022, λ₉/λ₁ = 6e-4 at the paper's size.
     H⁻¹ = (I − V diag(b/(a + b)) Vᵀ)/a. The prox in H (Becker & Fadili's rank-r reduction) is
-    x(β) = max(z − λ/a − Vβ/a, 0) at the root β ∈ Rᵏ of F(β) = β − b∘(Vᵀx(β) − Vᵀz), piecewise
-    linear with Jacobian I + diag(b/a)·VᵀDV (D: the support of x): semismooth Newton from the
-    last root, damped while it does not reduce ‖F‖, reaches it in a few steps. VᵀDV is formed
-    from whichever of the support or its complement is smaller (VᵀV = I).
+    x(β) = max(z₀ + V c(β), 0), z₀ = y − (∇f + λ)/a, c(β) = w − β/a, w = b/(a(a + b))∘Vᵀ∇f,
+    at the root β ∈ Rᵏ of F(β) = β − b∘(Vᵀx(β) − Vᵀz), z = y − H⁻¹∇f, piecewise linear with
+    Jacobian I + diag(b/a)·VᵀDV (D: the support of x): semismooth Newton from the last root,
+    damped while it does not reduce ‖F‖, reaches it in a few steps.
+    The root is sought on the voxels that can be non-zero. With c₀ = c(β) at the last root and
+    u = z₀ + V c₀ (one pass over all voxels), |(V(c − c₀))_j| ≤ ‖V_j‖·‖c − c₀‖ (V_j the j-th
+    row of V), so while ‖c − c₀‖ ≤ r only {j : u_j + ‖V_j‖·r > 0} can be non-zero: a few per
+    cent of the voxels near a sparse minimum, all of them when that is over a quarter. r starts
+    at 1.25 times the last step's move ‖c − c₀‖; when the root found on the set moves c farther
+    than r, the search is redone from it on the set for 1.25 times that move, so the result is
+    the exact prox. Per step: one projection over all voxels (Vᵀ∇f; Vᵀy is the caller's, the
+    projection the step that made y returned) and one product V c₀, against two per Newton
+    evaluation over all voxels before (benchmarks/time_to_solution.py: the prox's share of a
+    SpaRSA iteration fell from 30 % to about 10 %).
     """
 
     def __init__(self, values: np.ndarray, vectors: np.ndarray) -> None:
         count = vectors.shape[0]
         self.vectors = vectors.reshape(count, -1)
-        self.gram = self.vectors @ self.vectors.T
+        self.gram = (self.vectors @ self.vectors.T).astype(np.float64)
+        self.column_norms = np.sqrt(np.einsum("ij,ij->j", self.vectors, self.vectors))
         self.top = LIPSCHITZ_MARGIN * np.asarray(values[:count], dtype=np.float64)
         self.a = LIPSCHITZ_MARGIN * float(values[count])
         self.b = np.maximum(self.top - self.a, 0.0)
         self.root = np.zeros(count)
+        self.move = 0.0
 
     def grow(self) -> None:
         self.set_scale(self.a * DEFLATED_GROWTH)
@@ -485,36 +540,24 @@ class DeflatedMetric:
         self.a = scale
         self.b = np.maximum(self.top - scale, 0.0)
 
-    def curvature(self, step: np.ndarray, step_image_sq: float) -> float:
+    def project(self, values: np.ndarray) -> np.ndarray:
+        """Vᵀ·values (float64, k)."""
+        return (self.vectors @ values.reshape(-1)).astype(np.float64)
+
+    def curvature(
+        self, step: np.ndarray, step_image_sq: float, along_step: np.ndarray | None = None
+    ) -> float:
         """The curvature of ½‖A t − i‖² along a step s off V, (‖A s‖² − Σ λ_i (v_iᵀs)²) /
-        (‖s‖² − Σ (v_iᵀs)²), with ‖A s‖² = `step_image_sq` (Barzilai–Borwein in this metric);
-        ‖A s‖²/‖s‖² when s lies (numerically) in the span of V."""
-        along = self._project(step)
+        (‖s‖² − Σ (v_iᵀs)²), with ‖A s‖² = `step_image_sq` and Vᵀs = `along_step` (computed when
+        None) (Barzilai–Borwein in this metric); ‖A s‖²/‖s‖² when s lies (numerically) in the
+        span of V."""
+        along = self.project(step) if along_step is None else along_step
         size = float(np.vdot(step, step))
         off_size = size - float(np.sum(along**2))
         off_image = step_image_sq - float(np.sum(self.top / LIPSCHITZ_MARGIN * along**2))
         if off_size > 1e-6 * size and off_image > 0:
             return off_image / off_size
         return step_image_sq / size if size > 0 else self.a
-
-    def _project(self, values: np.ndarray) -> np.ndarray:
-        return (self.vectors @ values.ravel()).astype(np.float64)
-
-    def _primal(self, centre: np.ndarray, root: np.ndarray, out: np.ndarray) -> None:
-        """out = max(centre − V·root/a, 0)."""
-        flat = out.reshape(-1)
-        np.matmul((-root / self.a).astype(DTYPE), self.vectors, out=flat)
-        flat += centre.reshape(-1)
-        np.maximum(flat, 0.0, out=flat)
-
-    def _support_gram(self, out: np.ndarray) -> np.ndarray:
-        support = np.flatnonzero(out.reshape(-1))
-        if 2 * support.size <= out.size:
-            chosen = self.vectors[:, support]
-            return (chosen @ chosen.T).astype(np.float64)
-        outside = np.flatnonzero(out.reshape(-1) == 0)
-        chosen = self.vectors[:, outside]
-        return (self.gram - chosen @ chosen.T).astype(np.float64)
 
     def proximal_step(
         self,
@@ -523,39 +566,115 @@ class DeflatedMetric:
         weight: float,
         out: np.ndarray,
         scratch: np.ndarray,
-    ) -> None:
+        along_y: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """out ← the prox step from y with step H⁻¹·gradient; returns Vᵀout. `along_y`: Vᵀy
+        (computed when None)."""
         a, b = self.a, self.b
-        along = self._project(gradient)
+        along_gradient = self.project(gradient)
+        if along_y is None:
+            along_y = self.project(y)
+        shift = b / (a * (a + b)) * along_gradient
+        along_z = along_y - along_gradient / a + self.gram @ shift
+        root = self.root
+        start = shift - root / a
         np.multiply(gradient, -1.0 / a, out=scratch)
         scratch += y
-        flat = scratch.reshape(-1)
-        flat += ((b / (a * (a + b))) * along).astype(DTYPE) @ self.vectors
-        along_z = self._project(scratch)
         scratch -= np.float32(weight / a)
-        root = self.root.copy()
-        self._primal(scratch, root, out)
-        residual = root - b * (self._project(out) - along_z)
+        np.matmul(start.astype(DTYPE), self.vectors, out=out.reshape(-1))
+        scratch += out
+        radius = self.move
+        for _ in range(MAX_RESTRICTIONS):
+            restriction = self._restrict(scratch, radius, out)
+            root, values, along_out = self._newton(restriction, root, shift, start, along_z, out)
+            move = float(np.linalg.norm(shift - root / a - start))
+            if move <= radius or restriction.complete:
+                break
+            radius = CANDIDATE_MARGIN * move
+        else:
+            restriction = self._restrict(scratch, math.inf, out)
+            root, values, along_out = self._newton(restriction, root, shift, start, along_z, out)
+        if not restriction.complete:
+            out.fill(0.0)
+            out.reshape(-1)[restriction.indices] = values
+        self.root = root
+        self.move = CANDIDATE_MARGIN * move
+        return along_out
+
+    def _restrict(self, centre: np.ndarray, radius: float, work: np.ndarray) -> _Restriction:
+        """The voxels j with u_j + ‖V_j‖·radius > 0 (all of them when that is most)."""
+        flat = centre.reshape(-1)
+        if math.isfinite(radius):
+            bound = work.reshape(-1)
+            np.multiply(self.column_norms, np.float32(radius), out=bound)
+            bound += flat
+            indices = np.flatnonzero(bound > 0.0)
+            if GATHER_FRACTION * indices.size <= flat.size:
+                return _Restriction(indices, self.vectors[:, indices], flat[indices])
+        return _Restriction(slice(None), self.vectors, flat)
+
+    def _newton(
+        self,
+        restriction: _Restriction,
+        root: np.ndarray,
+        shift: np.ndarray,
+        start: np.ndarray,
+        along_z: np.ndarray,
+        out: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The root of F on `restriction`'s voxels from `root`: (β, x there, Vᵀx). x is
+        written into `out` when the restriction is all the voxels."""
+        a, b = self.a, self.b
+        values = out.reshape(-1) if restriction.complete else np.empty_like(restriction.centre)
+
+        def evaluate(beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            direction = (shift - beta / a - start).astype(DTYPE)
+            np.matmul(direction, restriction.vectors, out=values)
+            np.add(values, restriction.centre, out=values)
+            np.maximum(values, 0.0, out=values)
+            along = (restriction.vectors @ values).astype(np.float64)
+            return along, beta - b * (along - along_z)
+
+        along, residual = evaluate(root)
+        scale = float(np.linalg.norm(b * along_z))
         for _ in range(MAX_NEWTON_STEPS):
             size = float(np.linalg.norm(residual))
-            if size <= NEWTON_RTOL * (
-                float(np.linalg.norm(root)) + float(np.linalg.norm(b * along_z))
-            ):
+            if size <= NEWTON_RTOL * (float(np.linalg.norm(root)) + scale):
                 break
-            jacobian = np.eye(root.size) + (b / a)[:, None] * self._support_gram(out)
+            jacobian = np.eye(root.size) + (b / a)[:, None] * self._support_gram(
+                restriction, values > 0.0
+            )
             step = np.linalg.solve(jacobian, residual)
             for _ in range(MAX_NEWTON_HALVINGS):
                 trial = root - step
-                self._primal(scratch, trial, out)
-                trial_residual = trial - b * (self._project(out) - along_z)
+                along, trial_residual = evaluate(trial)
                 if np.linalg.norm(trial_residual) < size:
                     break
                 step = step / 2
             root, residual = trial, trial_residual
-        self.root = root
+        return root, values, along
 
-    def inner(self, first: np.ndarray, second: np.ndarray) -> float:
-        along_first = self._project(first)
-        along_second = along_first if second is first else self._project(second)
+    def _support_gram(self, restriction: _Restriction, positive: np.ndarray) -> np.ndarray:
+        """VᵀDV over the restriction's positive voxels, from the complement when that is
+        smaller (all the voxels: VᵀV = the Gram matrix), so it holds at most k/2 volumes."""
+        if restriction.complete and 2 * np.count_nonzero(positive) > positive.size:
+            outside = restriction.vectors[:, ~positive]
+            return self.gram - (outside @ outside.T).astype(np.float64)
+        chosen = restriction.vectors[:, positive]
+        return (chosen @ chosen.T).astype(np.float64)
+
+    def inner(
+        self,
+        first: np.ndarray,
+        second: np.ndarray,
+        along_first: np.ndarray | None = None,
+        along_second: np.ndarray | None = None,
+    ) -> float:
+        """⟨first, H second⟩; `along_*`: their projections Vᵀ· (computed when None)."""
+        if along_first is None:
+            along_first = self.project(first)
+        if along_second is None:
+            along_second = along_first if second is first else self.project(second)
         return self.a * float(np.vdot(first, second)) + float(
             np.sum(self.b * along_first * along_second)
         )
@@ -613,6 +732,9 @@ class Fista(Method):
             self.ax_prev[...] = self.ax
         self.momentum = 1.0
         self.metric = deflated or self._scalar_metric()
+        # Vᵀ of x, x_prev, y and the trial (the deflated metric's; empty for the scalar one).
+        self.x_along = self.metric.project(self.x)
+        self.x_prev_along = self.y_along = self.trial_along = self.x_along
 
     def _deflated(self) -> DeflatedMetric | None:
         """The rank-k metric, or None (then the `lipschitz` step) for k = 0 or a problem too
@@ -640,6 +762,7 @@ class Fista(Method):
         momentum_next = (1.0 + math.sqrt(1.0 + 4.0 * self.momentum**2)) / 2.0
         beta = (self.momentum - 1.0) / momentum_next
         self.momentum = momentum_next
+        self.y_along = self.x_along + beta * (self.x_along - self.x_prev_along)
         for point, current, previous in (
             (self.y, self.x, self.x_prev),
             (self.ay, self.ax, self.ax_prev),
@@ -650,7 +773,9 @@ class Fista(Method):
 
     def _trial(self) -> float:
         """x_prev ← prox step from y, ax_prev ← A x_prev; returns ½‖A x_prev − i‖²."""
-        self.metric.proximal_step(self.y, self.gradient, self.lambda_abs, self.x_prev, self.scratch)
+        self.trial_along = self.metric.proximal_step(
+            self.y, self.gradient, self.lambda_abs, self.x_prev, self.scratch, self.y_along
+        )
         self.op.forward(self.x_prev, out=self.ax_prev)
         np.subtract(self.ax_prev, self.data, out=self.misfit)
         return 0.5 * _norm(self.misfit) ** 2
@@ -665,7 +790,7 @@ class Fista(Method):
         bound = (
             data_term_at_y
             + float(np.vdot(self.scratch, self.gradient))
-            + 0.5 * self.metric.inner(self.scratch, self.scratch)
+            + 0.5 * self.metric.inner(self.scratch, self.scratch, self.trial_along - self.y_along)
         )
         eps = float(np.finfo(DTYPE).eps)
         misfit_at_y = math.sqrt(2.0 * data_term_at_y)
@@ -687,10 +812,12 @@ class Fista(Method):
             data_term = self._trial()
         self.x, self.x_prev = self.x_prev, self.x
         self.ax, self.ax_prev = self.ax_prev, self.ax
+        self.x_along, self.x_prev_along = self.trial_along, self.x_along
         if self.restart:
             np.subtract(self.y, self.x, out=self.y)
             np.subtract(self.x, self.x_prev, out=self.scratch)
-            if self.metric.inner(self.y, self.scratch) > 0.0:
+            back = self.y_along - self.x_along
+            if self.metric.inner(self.y, self.scratch, back, self.x_along - self.x_prev_along) > 0:
                 self.momentum = 1.0
                 self.restarts += 1
         step = np.subtract(self.x, self.x_prev, out=self.scratch)
@@ -931,10 +1058,11 @@ def constant_pieces(volume: np.ndarray) -> float:
 # The registry's entries (`recon.registry`). Memory: the float32 volumes each solver holds while
 # it iterates, beyond the operator and the data: its iterates and work arrays, the top
 # eigenvector cached on the operator (TV, Tikhonov), one transient (|t| for the L1 penalty) and
-# the copy of the result; FISTA's deflated step adds its k eigenvectors and, transiently, up to
-# k/2 more (`DeflatedMetric._support_gram`), which the estimate adds for `eigenpairs`. Setup: the
-# power iteration for λ₁ (5 or 6 normal evaluations at the paper's size, to 1e-4), or Lanczos
-# with its start for the deflated step (17 at rank 8 at the paper's size).
+# the copy of the result; the deflated metric adds its k eigenvectors, their column norms and,
+# transiently, up to k/2 more (`DeflatedMetric._support_gram`, `_restrict`), which the estimate
+# adds for `eigenpairs`. Setup: the power iteration for λ₁ (5 or 6 normal evaluations at the
+# paper's size, to 1e-4), or Lanczos with its start for the deflated step (17 at rank 8 at the
+# paper's size).
 
 TIKHONOV = SolverSpec(
     name="tikhonov",

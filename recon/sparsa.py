@@ -98,6 +98,8 @@ class Sparsa(Method):
             op.adjoint(self.misfit, out=self.gradient)
         else:
             np.negative(self.gradient, out=self.gradient)
+        # Vᵀx and Vᵀtrial (the deflated metric's projections; empty for the scalar metric).
+        self.x_along = self.trial_along = self.metric.project(self.x)
         start = 0.5 * _norm(self.misfit) ** 2 + self.lambda_abs * l1_norm(self.x)
         self.objectives: deque[float] = deque([start], maxlen=MEMORY)
         metric = self.metric
@@ -120,7 +122,9 @@ class Sparsa(Method):
     def _try(self) -> tuple[float, float]:
         """trial ← the prox step from x at the metric's scale, a_trial ← A·trial; returns its
         objective and ½‖A trial − i‖²."""
-        self.metric.proximal_step(self.x, self.gradient, self.lambda_abs, self.trial, self.scratch)
+        self.trial_along = self.metric.proximal_step(
+            self.x, self.gradient, self.lambda_abs, self.trial, self.scratch, self.x_along
+        )
         self.op.forward(self.trial, out=self.a_trial)
         np.subtract(self.a_trial, self.data, out=self.misfit)
         data_term = 0.5 * _norm(self.misfit) ** 2
@@ -137,10 +141,12 @@ class Sparsa(Method):
                 break
             self.metric.set_scale(self.metric.scale * GROWTH)
         np.subtract(self.a_trial, self.ax, out=self.ax)
-        curvature = self.metric.curvature(self.scratch, _norm(self.ax) ** 2)
+        along_step = self.trial_along - self.x_along
+        curvature = self.metric.curvature(self.scratch, _norm(self.ax) ** 2, along_step)
         largest = self.largest_scale
         self.metric.set_scale(min(max(curvature, SMALLEST_SCALE * largest), largest))
         self.x, self.trial = self.trial, self.x
+        self.x_along = self.trial_along
         self.ax, self.a_trial = self.a_trial, self.ax
         self.op.adjoint(self.misfit, out=self.gradient)
         self.objectives.append(objective)

@@ -137,8 +137,9 @@ def test_a_solver_registered_by_a_test_runs_through_the_command_line(registered,
     default = json.loads(capsys.readouterr().out)["estimate"]
     scene = int(np.prod(estimate["scene_shape"]))
     rank = default["deflation_rank"]
-    # 40 scene volumes declared against SpaRSA's 6 and its eigenvectors (and half as many again)
-    held = 6 + rank + -(-rank // 2)
+    # 40 scene volumes declared against SpaRSA's 6 and its eigenvectors (half as many again
+    # transiently, and their column norms)
+    held = 6 + rank + -(-rank // 2) + 1
     assert estimate["phases_bytes"]["solve"] - default["phases_bytes"]["solve"] == pytest.approx(
         (40 - held) * 4 * scene + (3 - 5) * 4 * int(np.prod(estimate["data_shape"])), rel=1e-6
     )

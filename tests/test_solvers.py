@@ -429,6 +429,38 @@ def test_deflated_prox_solves_its_metric_problem(rank):
     assert out.min() >= 0 and (out == 0).any() and (out > 0).any()
 
 
+def test_deflated_prox_on_its_candidate_voxels_meets_the_optimality_conditions():
+    """The prox searches its root on the voxels its bound leaves (a few per cent here); from a
+    root left by other steps (another scale, another gradient) it must still return the exact
+    prox: x ≥ 0 and the KKT conditions of the metric problem, q = ∇f + H(x − y) + λ, q = 0 on
+    the support and q ≥ 0 off it, and Vᵀx as it returns."""
+    from zcam.recon.solvers import DeflatedMetric
+
+    rng = np.random.default_rng(5)
+    rank, shape = 4, (4, 25, 100)
+    basis, _ = np.linalg.qr(rng.standard_normal((np.prod(shape), rank)))
+    vectors = basis.T.reshape(rank, *shape).astype(np.float32)
+    metric = DeflatedMetric(np.array([400.0, 40.0, 9.0, 3.0, 1.0]), vectors)
+    v = vectors.reshape(rank, -1).astype(np.float64)
+    y = np.where(rng.random(shape) < 0.05, rng.random(shape), 0.0).astype(np.float32)
+    out, scratch = np.empty_like(y), np.empty_like(y)
+    supports = []
+    for scale, seed in [(1.0, 0), (0.02, 1), (3.0, 2), (0.05, 3)]:
+        metric.set_scale(scale)
+        gradient = np.random.default_rng(seed).standard_normal(shape).astype(np.float32)
+        weight = 1.5
+        along = metric.proximal_step(y, gradient, weight, out, scratch)
+        x, step = out.ravel().astype(np.float64), (out - y).ravel().astype(np.float64)
+        q = gradient.ravel() + scale * step + v.T @ (metric.b * (v @ step)) + weight
+        tolerance = 1e-4 * np.abs(q).max()
+        assert out.min() >= 0
+        assert np.abs(q[x > 0]).max() <= tolerance
+        assert q[x == 0].min() >= -tolerance
+        np.testing.assert_allclose(along, v @ x, rtol=1e-4, atol=1e-6)
+        supports.append(np.count_nonzero(x) / x.size)
+    assert 0 < max(supports) < 0.2
+
+
 def test_deflated_step_reaches_the_same_minimum_in_fewer_iterations(three_planes, sparse_truth):
     op, _ = three_planes
     _, data = sparse_truth
