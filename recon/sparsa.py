@@ -10,8 +10,12 @@ b_i = max(1.01·λ_i − a, 0)), with two differences that make it fast on a spa
   s = x_k − x_{k−1} off V, a = (‖A s‖² − Σ λ_i (v_iᵀs)²)/(‖s‖² − Σ (v_iᵀs)²) (Barzilai and
   Borwein's first rule in the deflated metric, `DeflatedMetric.curvature`), clipped to
   [1e-12, 1]·1.01·λ₁;
-- a step is accepted when F(x⁺) ≤ max(F_{k−9}, …, F_k) − (σ/2)·a·‖x⁺ − x‖² (the non-monotone
-  test, memory M = 10, σ = 1e-4); otherwise a doubles and the step is tried again.
+- a step is accepted when F(x⁺) ≤ max(F_{k−M+1}, …, F_k) − (σ/2)·a·‖x⁺ − x‖² (the
+  non-monotone test, memory M = 20, σ = 1e-4); otherwise a doubles and the step is tried again.
+  M = 20 against the usual 10: on the Fig. 5 stack at λ_rel 0.0015, 0.003 and 0.006 (two to
+  four Lanczos bases each, whose last-digit differences move the Barzilai–Borwein path by
+  ±10 %), the forwards and adjoints to within 1e-3 of each minimum were 9 % fewer in all (fewer
+  rejected trials; at 0.006 alone 2 % more); M = 40 took 3 % fewer than 20 at 0.003.
 
 Why it works here: the minimum of the Fig. 5 stack is sparse (0.15 % of the voxels) and its
 iterates change on the support, where the curvature is tiny: ‖A s‖²/‖s‖² along the error of
@@ -55,7 +59,7 @@ from zcam.recon.solvers import (
     run,
 )
 
-MEMORY = 10
+MEMORY = 20
 SUFFICIENT_DECREASE = 1e-4
 SMALLEST_SCALE = 1e-12
 GROWTH = 2.0
