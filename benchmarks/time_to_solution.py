@@ -1,10 +1,10 @@
 """Time to solution on the Fig. 5 stack against the true minimum (issues 14 and 28). Prints
 figures; gates nothing.
 
-    .venv/bin/python benchmarks/time_to_solution.py [--reference-iterations 400]
+    .venv/bin/python benchmarks/time_to_solution.py [--reference-iterations 400 | --l1-minimum F]
         [--budget 1500] [--variants sparsa,fista,fista-rank16,fista-plain,admm]
         [--tv-variants admm-tv,tv] [--tv-budget 1000] [--tv-reference-iterations 800]
-        [--no-warm-starts] [--json]
+        [--no-warm-starts | --only-warm-starts [--warm-start-iterations 2400]] [--json]
 
 The independent fixture's mseq-2-8 stack (../shared/fixtures/fig5/mseq-2-8.npz, 64 × 114 ×
 171, its noise added with a seeded RNG) is reconstructed on the resampled model and the scene
@@ -15,19 +15,23 @@ The reference is the minimum: the lowest objective any run reaches, where the ru
 it (SpaRSA for L1, the first of `--tv-variants` for TV) is run for `--reference-iterations`
 (`--tv-reference-iterations`), then for twice as many, and so on until doubling lowers its
 objective by less than 1e-5 relative (at most three doublings for L1, one for TV, whose
-iterations cost more; `converged` says whether it got there). For
-each variant: the iterations and the wall time until its objective is within 1e-3 (relative)
-of that minimum (setup, eigenvalues included; every run cold: the kernel cache is a fresh
-folder with a cap of 0), each also as a count of forward+adjoint pairs, the pair timed in the
-same run (best of 5, before the variants; the same figure after them shows how the machine's
-load moved meanwhile). A variant that does not get there within `--budget` iterations says so.
+iterations cost more; `converged` says whether it got there; `--l1-minimum` takes the L1 one
+from an earlier run, to time the variants alone). For each variant: the iterations and the
+wall time until its objective is within 1e-3 (relative) of that minimum (setup, eigenvalues
+included; every run cold: the kernel cache is a fresh folder with a cap of 0), each also as a count of forward+adjoint pairs: of the median pair
+timed during that run, one after every 10th iteration, off its clock (`pair_s_during`; this
+machine's pair drifts by ±25 % within a minute), and of the pair timed before the variants
+(best of 5 after 3 untimed, `pairs_of_pair_before`; the same figure after them shows how the
+machine's load moved meanwhile). A variant that does not get there within `--budget`
+iterations says so.
 Variants: `sparsa` (the default: Barzilai–Borwein steps in the rank-8 deflated metric),
 `sparsa-rank16`, `fista` (the deflated step, rank 8), `fista-rank16`, `fista-plain` (step 1/L),
 `admm` (L1); for TV `admm-tv` and `tv` (FISTA with the FGP prox).
 
 Warm starts across a sweep's λ values (`--no-warm-starts` skips them): λ_rel 0.006, 0.003 and
 0.0015 solved one after another by SpaRSA, each from zero and each from the previous λ's
-solution, with the pairs to within 1e-3 of that λ's own minimum (a long run at each λ).
+solution, with the pairs to within 1e-3 of that λ's own minimum (a long run at each λ: the
+doubling rule, or one run of `--warm-start-iterations`; `--only-warm-starts` skips the rest).
 Whether every ball is within 1 voxel laterally and 2 axially (`recon.evaluate.locate_points`,
 as tests/test_paper_fig5.py checks) at the default's first iterate within 1e-3 of the minimum.
 The 1-minute load average is printed before and after. Each solve is announced on stderr as it
@@ -67,6 +71,7 @@ VARIANTS = {
     "tv": ("tv", {}),
 }
 SWEEP_LAMBDAS = (0.006, 0.003, 0.0015)
+PAIR_EVERY = 10
 
 
 def problem():
@@ -83,11 +88,14 @@ def problem():
     return built, fixture["sphere_centres_mm"]
 
 
-def pair_s(op, repeats: int = 5) -> float:
-    """The best of `repeats` forward+adjoint pairs."""
+def pair_s(op, repeats: int = 5, warmup: int = 3) -> float:
+    """The best of `repeats` forward+adjoint pairs after `warmup` untimed ones (the first
+    transforms of a process run up to 1.7 times slower, which would shrink every count)."""
     x = np.random.default_rng(0).random(op.input_shape).astype(np.float32)
     image = np.empty(op.output_shape, dtype=np.float32)
     back = np.empty(op.input_shape, dtype=np.float32)
+    for _ in range(warmup):
+        op.adjoint(op.forward(x, out=image), out=back)
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
@@ -104,9 +112,10 @@ def cold(op) -> None:
     op._fingerprint = None
 
 
-def solve(built, variant: str, penalty: str, iterations: int, level=None, **extra):
+def solve(built, variant: str, penalty: str, iterations: int, level=None, pairs=None, **extra):
     """Run a variant cold; stop at `level` if given. Returns (result, seconds per iteration
-    from the start)."""
+    from the start). `pairs`: a list that receives a pair timed after every `PAIR_EVERY`-th
+    iteration, off the solve's clock."""
     name, options = VARIANTS[variant]
     lambda_rel = extra.pop("lambda_rel", LAMBDA_REL[penalty])
     print(
@@ -117,10 +126,16 @@ def solve(built, variant: str, penalty: str, iterations: int, level=None, **extr
     )
     cold(built.operator)
     stamps: list[float] = []
+    paused = 0.0
     start = time.perf_counter()
 
     def record(iteration, state):
-        stamps.append(time.perf_counter() - start)
+        nonlocal paused
+        stamps.append(time.perf_counter() - start - paused)
+        if pairs is not None and iteration % PAIR_EVERY == 0:
+            begin = time.perf_counter()
+            pairs.append(pair_s(built.operator, repeats=1, warmup=0))
+            paused += time.perf_counter() - begin
         return level is not None and state.report.objective <= level
 
     result = solver_spec(name).solve(
@@ -163,8 +178,12 @@ def minimum(
 
 
 def time_to(built, variant: str, penalty: str, level: float, budget: int, pair: float, **extra):
-    """Iterations, seconds and pairs to `level`, or how far the budget got."""
-    result, stamps = solve(built, variant, penalty, budget, level=level, **extra)
+    """Iterations, seconds and pairs to `level`, or how far the budget got: pairs of the
+    median pair timed during the run (`pair` when it was too short to time one), and of `pair`
+    (the one before every variant)."""
+    during: list[float] = []
+    result, stamps = solve(built, variant, penalty, budget, level=level, pairs=during, **extra)
+    pair_during = float(np.median(during)) if during else pair
     objective = np.array(result.history["objective"])
     reached = np.nonzero(objective <= level)[0]
     if not reached.size:
@@ -172,7 +191,8 @@ def time_to(built, variant: str, penalty: str, level: float, budget: int, pair: 
             "reached": False,
             "iterations_run": budget,
             "best_relative_excess": float(objective.min() / level * (1 + TARGET) - 1),
-            "pairs_run": stamps[-1] / pair,
+            "pairs_run": stamps[-1] / pair_during,
+            "pair_s_during": pair_during,
         }, result
     iterations = int(reached[0]) + 1
     seconds = stamps[iterations - 1]
@@ -181,7 +201,9 @@ def time_to(built, variant: str, penalty: str, level: float, budget: int, pair: 
         "iterations": iterations,
         "seconds": seconds,
         "setup_s": result.setup_s,
-        "pairs": seconds / pair,
+        "pairs": seconds / pair_during,
+        "pair_s_during": pair_during,
+        "pairs_of_pair_before": seconds / pair,
     }, result
 
 
@@ -195,7 +217,11 @@ def warm_starts(built, args, pair: float) -> dict[str, object]:
     figures: dict[str, object] = {}
     previous = None
     for lam in SWEEP_LAMBDAS:
-        level = minimum(built, ["sparsa"], "l1", args.reference_iterations, lambda_rel=lam)
+        if args.warm_start_iterations:
+            level = minimum(built, ["sparsa"], "l1", args.warm_start_iterations, 0, lambda_rel=lam)
+        else:
+            level = minimum(built, ["sparsa"], "l1", args.reference_iterations, lambda_rel=lam)
+        figures[f"lambda_{lam:g}_minimum"] = level
         target = level["objective"] * (1 + TARGET)
         cold_run, _ = time_to(built, "sparsa", "l1", target, args.budget, pair, lambda_rel=lam)
         warm_run, result = time_to(
@@ -210,11 +236,22 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reference-iterations", type=int, default=400)
     parser.add_argument("--budget", type=int, default=1500)
+    parser.add_argument(
+        "--l1-minimum", type=float, help="the L1 minimum of an earlier run, instead of its runs"
+    )
     parser.add_argument("--variants", default="sparsa,sparsa-rank16,fista,fista-rank16,admm")
     parser.add_argument("--tv-variants", default="admm-tv,tv")
     parser.add_argument("--tv-budget", type=int, default=1000)
     parser.add_argument("--tv-reference-iterations", type=int, default=800)
-    parser.add_argument("--no-warm-starts", action="store_true")
+    phases = parser.add_mutually_exclusive_group()
+    phases.add_argument("--no-warm-starts", action="store_true")
+    phases.add_argument("--only-warm-starts", action="store_true", help="skip the L1 and TV runs")
+    parser.add_argument(
+        "--warm-start-iterations",
+        type=int,
+        default=0,
+        help="each λ's minimum from one SpaRSA run this long (default: the doubling rule)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as cache:
@@ -235,10 +272,26 @@ def measure(args: argparse.Namespace) -> dict[str, object]:
         "fft_shape": list(op.fft_shape),
     }
     pair_before = pair_s(op)
-    l1 = minimum(built, ["sparsa"], "l1", args.reference_iterations)
+    timings: dict[str, object] = {}
+    if not args.only_warm_starts:
+        figures.update(variants(built, centres, args, pair_before, timings))
+    if not args.no_warm_starts:
+        figures["warm_starts"] = warm_starts(built, args, pair_before)
+    figures["pair_s"] = {"before": pair_before, "after": pair_s(op)}
+    figures["time_to_1e-3_of_minimum"] = timings
+    figures["load_1min_after"] = os.getloadavg()[0]
+    return figures
+
+
+def variants(built, centres, args, pair_before: float, timings: dict) -> dict[str, object]:
+    """The L1 and TV minima and each variant's time to them (into `timings`)."""
+    figures: dict[str, object] = {}
+    if args.l1_minimum:
+        l1 = {"objective": args.l1_minimum, "runs": "given (--l1-minimum)"}
+    else:
+        l1 = minimum(built, ["sparsa"], "l1", args.reference_iterations)
     figures["l1_minimum"] = l1
     level = l1["objective"] * (1 + TARGET)
-    timings: dict[str, object] = {}
     for variant in args.variants.split(","):
         timings[variant], result = time_to(built, variant, "l1", level, args.budget, pair_before)
         if variant == "sparsa" and timings[variant]["reached"]:
@@ -251,11 +304,6 @@ def measure(args: argparse.Namespace) -> dict[str, object]:
             timings[variant], _ = time_to(
                 built, variant, "tv", tv_level, args.tv_budget, pair_before
             )
-    if not args.no_warm_starts:
-        figures["warm_starts"] = warm_starts(built, args, pair_before)
-    figures["pair_s"] = {"before": pair_before, "after": pair_s(op)}
-    figures["time_to_1e-3_of_minimum"] = timings
-    figures["load_1min_after"] = os.getloadavg()[0]
     return figures
 
 
