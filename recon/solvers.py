@@ -33,8 +33,8 @@ A solver is a step function plus a prox:
   L = 1.01·λ₁ (power iteration); `backtracking` starts L at the Rayleigh quotient of Aᵀi and
   doubles it when the sufficient-decrease test fails. Every rule keeps the test in its metric
   and grows the metric when it fails. A t is carried along the iterates, so an iteration costs
-  one forward and one adjoint (the deflated step adds k-vector projections, about half a pair
-  at the paper's size, and 17 normal evaluations of Lanczos setup). `restart=True` adds
+  one forward and one adjoint (the deflated step adds its prox, about a fifth of a pair at the
+  paper's size, and 17 normal evaluations of Lanczos setup). `restart=True` adds
   O'Donoghue & Candès's gradient restart.
   Evidence (benchmarks/time_to_solution.py, the Fig. 5 stack, resampled, λ_rel 0.003): a
   mask's kernel is non-negative, so λ₁ (its mean) stands alone and the spectrum falls steeply,
@@ -1062,7 +1062,8 @@ def constant_pieces(volume: np.ndarray) -> float:
 # transiently, up to k/2 more (`DeflatedMetric._support_gram`, `_restrict`), which the estimate
 # adds for `eigenpairs`. Setup: the power iteration for λ₁ (5 or 6 normal evaluations at the
 # paper's size, to 1e-4), or Lanczos with its start for the deflated step (17 at rank 8 at the
-# paper's size).
+# paper's size, 23–27 pairs with ARPACK's work and the first adjoint). FISTA's deflated
+# iteration measured 1.2 pairs there (benchmarks/time_to_solution.py).
 
 TIKHONOV = SolverSpec(
     name="tikhonov",
@@ -1080,7 +1081,8 @@ FISTA = SolverSpec(
     summary="non-negative L1 by FISTA, deflated step",
     default_lambda_rel=0.003,
     memory=SolverMemory(scene=7, data=5),
-    setup_pairs=17,
+    setup_pairs=25,
+    iteration_pairs=1.2,
     eigenpairs=True,
     options={
         "step": StepRule.DEFLATED.value,

@@ -183,15 +183,17 @@ def sparsa(
 
 # Memory: x, the trial, the gradient, a scratch volume, |t| transiently and the result's copy;
 # A x, A trial, the misfit and the data (and the adjoint's and the power iteration's buffers on
-# the operator). Time: one adjoint and about 1.2 trials (a forward and the deflated prox, about
-# half a pair) per iteration at the paper's size.
+# the operator). Time, measured at the paper's size (benchmarks/time_to_solution.py, against
+# the pair timed during the run): 1.2–1.4 pairs per iteration (one adjoint and about 1.05
+# trials, a forward and the deflated prox each), and 25 for the setup (Lanczos's 17 normal
+# evaluations, ARPACK's own work and the first adjoint).
 SPARSA = SolverSpec(
     name="sparsa",
     solve=sparsa,
     summary="non-negative L1 by SpaRSA (Barzilai–Borwein steps) in the deflated metric",
     default_lambda_rel=0.003,
     memory=SolverMemory(scene=6, data=5),
-    setup_pairs=18,
+    setup_pairs=25,
     iteration_pairs=1.4,
     eigenpairs=True,
     options={"rank": DEFLATED_RANK, "initial": None},
