@@ -85,7 +85,7 @@ MAX_BACKTRACKS = 60
 MAX_NEWTON_STEPS = 30
 MAX_NEWTON_HALVINGS = 8
 # The deflated prox's search for its root on the voxels that can be non-zero
-# (`DeflatedMetric.proximal_step`): the radius over the last root's ‖c‖, how many times a larger
+# (`DeflatedMetric.proximal_step`): its radius over the last move of c, how many times a larger
 # set is tried before all voxels are, and the fraction (1/4) above which it takes all of them.
 CANDIDATE_MARGIN = 1.25
 MAX_RESTRICTIONS = 4
@@ -480,7 +480,8 @@ class ScalarMetric:
 @dataclass
 class _Restriction:
     """The voxels the deflated prox may make non-zero (`DeflatedMetric._restrict`): their
-    columns of V (k × n, a view when they are all the voxels) and their z₀."""
+    indices, their columns of the (k, N) basis (a view when they are all the voxels) and their
+    u = z₀ + V c₀."""
 
     indices: np.ndarray | slice
     vectors: np.ndarray
@@ -594,6 +595,7 @@ class DeflatedMetric:
         else:
             restriction = self._restrict(scratch, math.inf, out)
             root, values, along_out = self._newton(restriction, root, shift, start, along_z, out)
+            move = float(np.linalg.norm(shift - root / a - start))
         if not restriction.complete:
             out.fill(0.0)
             out.reshape(-1)[restriction.indices] = values
