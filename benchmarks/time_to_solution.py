@@ -165,13 +165,14 @@ def minimum(
     lowest, record = float("inf"), {}
     for variant in variants:
         count, previous, converged = iterations, None, False
-        for _ in range(doublings + 1):
+        for doubling in range(doublings + 1):
+            count = iterations * 2**doubling
             result, _ = solve(built, variant, penalty, count, **extra)
             value = min(result.history["objective"])
             if previous is not None and (previous - value) <= DOUBLING_RTOL * value:
                 converged = True
                 break
-            previous, count = value, 2 * count
+            previous = value
         record[variant] = {"iterations": count, "objective": value, "converged": converged}
         lowest = min(lowest, value)
     return {"objective": lowest, "runs": record}
